@@ -1,0 +1,315 @@
+"""The assembly simulator: model, robot control at the policy rate, threads, state I/O.
+
+:class:`AssemblySim` knows nothing of gymnasium; :mod:`qdp.sim.env` wraps it. One control
+step (``1 / control_hz`` s) runs ``substeps`` physics steps, recomputing the OSC torque every
+``osc_every`` of them.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from qdp.assembly.furniture import FurnitureSpec, PartKind, get_furniture
+from qdp.assembly.predicates import SceneState
+from qdp.assembly.transforms import make_pose, mat_to_quat, quat_to_mat, rot_x, rot_z
+from qdp.sim.controller import OperationalSpaceController, OSCGains
+from qdp.sim.robots import RobotSpec, get_robot
+from qdp.sim.scene import FixtureSpec, build_scene_xml
+from qdp.sim.thread import Threads, _body_pose
+
+
+class SimulationUnstable(RuntimeError):
+    """The physics diverged (non-finite state or MuJoCo's bad-acceleration warning)."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator settings.
+
+    Attributes:
+        furniture: ``"square_table"`` or ``"one_leg"``.
+        robot: robot registry name.
+        timestep: physics step, s.
+        control_hz: policy rate, Hz.
+        osc_every: physics steps between OSC recomputations.
+        gains: OSC gains.
+        shape_variants: ``{leg name: variant}`` (:mod:`qdp.sim.shapes`).
+    """
+
+    furniture: str = "square_table"
+    robot: str = "panda"
+    timestep: float = 0.002
+    control_hz: float = 10.0
+    osc_every: int = 5
+    gains: OSCGains = OSCGains()
+    shape_variants: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def substeps(self) -> int:
+        return int(round(1.0 / (self.control_hz * self.timestep)))
+
+
+# Poses of parts resting on the table (world frame): a FurnitureBench part frame has its
+# y axis up when the tabletop lies face-up and a leg stands peg-down.
+UPRIGHT = rot_x(np.pi / 2)
+
+
+def resting_pose(spec: FurnitureSpec, part: int, x: float, y: float, yaw: float) -> np.ndarray:
+    """``(4, 4)`` world pose of ``part`` resting upright on the table at ``(x, y)``, yaw ``yaw``."""
+    p = spec.parts[part]
+    z = p.half_extents[1] - p.bbox_center[1]
+    return make_pose([x, y, z], rot_z(yaw) @ UPRIGHT)
+
+
+def _compile_quietly(xml: str) -> mujoco.MjModel:
+    # MuJoCo's OBJ decoder warns on stderr about FurnitureBench's texture coordinates (which
+    # qdp does not use); silence the C-level stderr for the compile only.
+    fd = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        return mujoco.MjModel.from_xml_string(xml)
+    finally:
+        os.dup2(fd, 2)
+        os.close(fd)
+        os.close(devnull)
+
+
+class AssemblySim:
+    """One MuJoCo scene of a furniture and a robot.
+
+    Attributes:
+        spec: the furniture; ``robot``: the arm; ``model``/``data``: MuJoCo.
+    """
+
+    def __init__(self, config: SimConfig = SimConfig()):
+        self.config = config
+        self.spec: FurnitureSpec = get_furniture(config.furniture)
+        self.robot: RobotSpec = get_robot(config.robot)
+        self.fixture = FixtureSpec()
+        self.xml = build_scene_xml(
+            self.spec, self.robot, timestep=config.timestep, fixture=self.fixture,
+            shape_variants=config.shape_variants,
+        )
+        self.model = _compile_quietly(self.xml)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.part_bodies = np.array([m.body(p.name).id for p in self.spec.parts])
+        self.part_qpos = np.array([m.joint(f"{p.name}_free").qposadr[0] for p in self.spec.parts])
+        self.part_dofs = np.array([m.joint(f"{p.name}_free").dofadr[0] for p in self.spec.parts])
+        self.arm_joint_ids = np.array([m.joint(j).id for j in self.robot.arm_joints])
+        self.arm_qpos = m.jnt_qposadr[self.arm_joint_ids]
+        self.arm_dofs = m.jnt_dofadr[self.arm_joint_ids]
+        self.finger_qpos = np.array([m.joint(j).qposadr[0] for j in self.robot.finger_joints])
+        self.finger_dofs = np.array([m.joint(j).dofadr[0] for j in self.robot.finger_joints])
+        tree = np.concatenate([self.arm_dofs, self.finger_dofs])
+        self.tree_dofs = np.sort(tree)
+        self.tcp_site = m.site(self.robot.tcp_site).id
+        self.hole_sites = np.array([m.site(c.name).id for c in self.spec.contacts])
+        self.arm_act = np.array([m.actuator(f"{j}_motor").id for j in self.robot.arm_joints])
+        self.finger_act = np.array([m.actuator(f"{j}_servo").id for j in self.robot.finger_joints])
+        self.osc = OperationalSpaceController(
+            m, self.data, self.arm_dofs, self.tree_dofs, self.tcp_site,
+            self.robot.torque_limits, self.robot.null_qpos, config.gains,
+        )
+        self.threads = Threads(m, self.spec, self.part_bodies)
+        self.finger_bodies = np.array(
+            [m.body(n).id for n in ("panda_leftfinger", "panda_rightfinger")]
+        )
+        self.part_geoms = [
+            set(np.flatnonzero(m.geom_bodyid == b).tolist()) for b in self.part_bodies
+        ]
+        self._geom_part = -np.ones(m.ngeom, dtype=np.int64)
+        for i, b in enumerate(self.part_bodies):
+            self._geom_part[m.geom_bodyid == b] = i
+        fx, fy = self.fixture.corner
+        top = self.spec.parts[self.spec.part_id(self.spec.base)]
+        self.stabilize_target = resting_pose(
+            self.spec, self.spec.part_id(self.spec.base),
+            fx - top.half_extents[0], fy - top.half_extents[2], 0.0,
+        )
+        self.target_pos = np.zeros(3)
+        self.target_mat = np.eye(3)
+        self.grip_closed = False
+        self.unstable = False
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, part_poses: np.ndarray, assembled: dict[int, int] | None = None,
+              arm_qpos: np.ndarray | None = None) -> None:
+        """Place parts at ``part_poses`` ``(P, 4, 4)``, the arm at home, gripper open.
+
+        ``assembled`` ``{part id: contact id}`` seats those legs, engaged, in those holes
+        (their entries in ``part_poses`` are ignored).
+        """
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self.threads.clear(d)
+        d.qpos[self.arm_qpos] = self.robot.home_qpos if arm_qpos is None else arm_qpos
+        d.qpos[self.finger_qpos] = self.robot.max_width / 2
+        for i, T in enumerate(part_poses):
+            self._set_part_pose(i, T)
+        mujoco.mj_kinematics(m, d)
+        for i, j in (assembled or {}).items():
+            self.seat(i, j)
+        mujoco.mj_forward(m, d)
+        self.target_pos = d.site_xpos[self.tcp_site].copy()
+        self.target_mat = d.site_xmat[self.tcp_site].reshape(3, 3).copy()
+        self.grip_closed = False
+        self._apply_gripper()
+        self.unstable = False
+
+    def seat(self, part: int, contact: int) -> None:
+        """Put ``part`` seated and engaged in ``contact`` (for pre-assembled starts)."""
+        d = self.data
+        base = self.spec.part_id(self.spec.base)
+        Tb = _body_pose(d, self.part_bodies[base])
+        T = Tb @ self.spec.assembled_rel_pose(self.spec.parts[part].name, self.spec.contacts[contact].name)
+        self._set_part_pose(part, T)
+        h = self.threads.holes[contact]
+        d.qpos[h.slide_qpos] = 0.0
+        d.qpos[h.turn_qpos] = 0.0
+        mujoco.mj_kinematics(self.model, d)
+        Tn = _body_pose(d, h.nut_body)
+        from qdp.assembly.transforms import pose_inv
+
+        rel = pose_inv(Tn) @ T
+        table = self.threads.as_array().reshape(-1, 8)
+        table[contact, 0] = part
+        table[contact, 1:4] = rel[:3, 3]
+        table[contact, 4:] = mat_to_quat(rel[:3, :3])
+        self.threads.load_array(d, table.ravel())
+
+    def _set_part_pose(self, i: int, T: np.ndarray) -> None:
+        a = self.part_qpos[i]
+        self.data.qpos[a:a + 3] = T[:3, 3]
+        self.data.qpos[a + 3:a + 7] = mat_to_quat(T[:3, :3])
+        self.data.qvel[self.part_dofs[i]:self.part_dofs[i] + 6] = 0.0
+
+    # ---------------------------------------------------------------- control
+    def set_target(self, pos: np.ndarray, mat: np.ndarray, grip_closed: bool) -> None:
+        """Target tool-centre pose (world, m) and gripper state for the next control step."""
+        self.target_pos = np.asarray(pos, dtype=np.float64)
+        self.target_mat = np.asarray(mat, dtype=np.float64)
+        self.grip_closed = bool(grip_closed)
+
+    def _apply_gripper(self) -> None:
+        w = 0.0 if self.grip_closed else self.robot.max_width / 2
+        self.data.ctrl[self.finger_act] = w
+
+    def control_step(self) -> list[tuple[int, int]]:
+        """Advance one control period. Returns new thread engagements.
+
+        Raises :class:`SimulationUnstable` if the physics diverges.
+        """
+        m, d = self.model, self.data
+        cfg = self.config
+        self._apply_gripper()
+        new = []
+        for _ in range(cfg.substeps // cfg.osc_every):
+            d.ctrl[self.arm_act] = self.osc.torque(self.target_pos, self.target_mat)
+            mujoco.mj_step(m, d, cfg.osc_every)
+            new += self.threads.update(d)
+        self._check_stable()
+        return new
+
+    def _check_stable(self) -> None:
+        d = self.data
+        bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+        if bad or not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel)):
+            self.unstable = True
+            raise SimulationUnstable(
+                f"physics diverged at t={d.time:.3f} s (non-finite state or bad accelerations)"
+            )
+
+    # ---------------------------------------------------------------- reading
+    def part_poses(self) -> np.ndarray:
+        """``(P, 4, 4)`` world poses of the parts."""
+        d = self.data
+        out = np.tile(np.eye(4), (len(self.part_bodies), 1, 1))
+        out[:, :3, :3] = d.xmat[self.part_bodies].reshape(-1, 3, 3)
+        out[:, :3, 3] = d.xpos[self.part_bodies]
+        return out
+
+    def contact_poses(self) -> np.ndarray:
+        """``(C, 4, 4)`` world poses of the contact points (hole centres on the face)."""
+        d = self.data
+        out = np.tile(np.eye(4), (len(self.hole_sites), 1, 1))
+        out[:, :3, :3] = d.site_xmat[self.hole_sites].reshape(-1, 3, 3)
+        out[:, :3, 3] = d.site_xpos[self.hole_sites]
+        return out
+
+    def ee_pose(self) -> np.ndarray:
+        d = self.data
+        return make_pose(d.site_xpos[self.tcp_site], d.site_xmat[self.tcp_site].reshape(3, 3))
+
+    def ee_velocity(self) -> np.ndarray:
+        """``(6,)`` linear (m/s) and angular (rad/s) velocity of the tool centre, world frame."""
+        v = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.tcp_site, v, 0)
+        return np.concatenate([v[3:], v[:3]])
+
+    def gripper_width(self) -> float:
+        return float(np.sum(self.data.qpos[self.finger_qpos]))
+
+    def finger_contacts(self) -> np.ndarray:
+        """``(P, 2)`` bool: finger (left, right) touches part ``p``."""
+        d, m = self.data, self.model
+        out = np.zeros((len(self.part_bodies), 2), dtype=bool)
+        if d.ncon == 0:
+            return out
+        g1, g2 = d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]
+        b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
+        for f, fb in enumerate(self.finger_bodies):
+            for ga, bb in ((g2, b1), (g1, b2)):
+                parts = self._geom_part[ga[bb == fb]]
+                out[parts[parts >= 0], f] = True
+        return out
+
+    def scene_state(self) -> SceneState:
+        return SceneState(
+            part_poses=self.part_poses(),
+            ee_pose=self.ee_pose(),
+            gripper_width=self.gripper_width(),
+            finger_contact=self.finger_contacts(),
+            engaged=self.threads.engaged.copy(),
+            stabilize_target=self.stabilize_target,
+        )
+
+    # ------------------------------------------------------------ state I/O
+    _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def get_state(self) -> np.ndarray:
+        """Flat ``float64`` vector of the full simulator state: MuJoCo's integration state
+        (time, qpos, qvel, act, warm start, ctrl, applied forces, equality activations), the
+        thread engagement table and the controller's target (pos 3, rot 9, grip 1)."""
+        n = mujoco.mj_stateSize(self.model, self._STATE_SPEC)
+        s = np.empty(n)
+        mujoco.mj_getState(self.model, self.data, s, self._STATE_SPEC)
+        ctrl = np.concatenate([self.target_pos, self.target_mat.ravel(), [float(self.grip_closed)]])
+        return np.concatenate([s, self.threads.as_array(), ctrl])
+
+    @property
+    def state_size(self) -> int:
+        return mujoco.mj_stateSize(self.model, self._STATE_SPEC) + len(self.threads.holes) * 8 + 13
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Restore a vector from :meth:`get_state` (same model); raises on a wrong size."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (self.state_size,):
+            raise ValueError(
+                f"state has shape {state.shape}, this simulator's state is ({self.state_size},); "
+                "was it saved from another furniture, robot or qdp version?"
+            )
+        n = mujoco.mj_stateSize(self.model, self._STATE_SPEC)
+        mujoco.mj_setState(self.model, self.data, state[:n], self._STATE_SPEC)
+        c = len(self.threads.holes) * 8
+        self.threads.load_array(self.data, state[n:n + c])
+        t = state[n + c:]
+        self.target_pos, self.target_mat = t[:3].copy(), t[3:12].reshape(3, 3).copy()
+        self.grip_closed = bool(t[12] > 0.5)
+        mujoco.mj_forward(self.model, self.data)
+        self.unstable = False

@@ -1,0 +1,312 @@
+"""Gymnasium environments of the square_table and one_leg assembly tasks.
+
+Registered ids: ``qdp/SquareTable-v0`` and ``qdp/OneLeg-v0`` (``gymnasium.make`` after
+``import qdp.sim``). Every keyword of :class:`AssemblyEnv` can be passed to ``make``.
+
+Actions (``action_mode="absolute"``, the default): the target tool-centre pose in the world
+frame and a gripper command, ``[x, y, z, r6 (6), grip]`` of shape ``(10,)`` with ``r6`` the
+6-D rotation (first two columns of the rotation matrix), or with ``rotation="quat"``
+``[x, y, z, qw, qx, qy, qz, grip]`` of shape ``(8,)``. ``grip > 0`` closes the gripper,
+``grip <= 0`` opens it. ``action_mode="delta"`` takes FurnitureBench's layout
+``[dx, dy, dz, qx, qy, qz, qw, grip]`` (note: scalar-*last* quaternion, as FurnitureBench),
+applied to the current tool pose.
+
+Position targets outside ``WORKSPACE_LIMITS`` are clipped to it (``info["action_clipped"]``).
+Actions of the wrong shape or with NaN/inf entries raise ``ValueError``.
+
+Observations: a dict with ``robot`` (``ee_pos (3,)`` m, ``ee_quat (4,)`` wxyz, ``ee_vel (6,)``
+m/s and rad/s, ``gripper_width (1,)`` m, ``joint_pos (7,)`` rad, ``joint_vel (7,)`` rad/s),
+``parts (P, 7)`` privileged part poses (pos, wxyz quat), ``contacts (C, 7)`` hole poses,
+``assembled (P,)`` int8 flags, ``engaged (C,)`` id of the part engaged in each hole or -1,
+and, when cameras are requested, ``images[cam]`` with ``rgb``, ``depth`` and ``segmentation``.
+Camera calibration is available from :meth:`AssemblyEnv.camera_calibration`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from qdp.assembly import predicates as P
+from qdp.assembly.transforms import (
+    mat_from_rot6d, mat_to_quat, quat_normalize, quat_to_mat, rot6d_from_mat,
+)
+from qdp.sim.cameras import CameraFrame, CameraRig
+from qdp.sim.core import AssemblySim, SimConfig, SimulationUnstable, resting_pose
+from qdp.sim.randomness import sample_layout
+from qdp.sim.scene import DEFAULT_CAMERAS, WRIST_CAMERA
+
+WORKSPACE_LIMITS = np.array([[0.20, 0.80], [-0.45, 0.45], [0.0, 0.50]])  # m, world x/y/z
+CAMERA_NAMES = tuple(c.name for c in DEFAULT_CAMERAS) + (WRIST_CAMERA,)
+
+
+class AssemblyEnv(gym.Env):
+    """One furniture-assembly scene.
+
+    Args:
+        furniture: ``"square_table"`` or ``"one_leg"``.
+        robot: robot registry name (``"panda"``).
+        randomness: ``"low"``, ``"med"`` or ``"high"``.
+        action_mode: ``"absolute"`` or ``"delta"``.
+        rotation: ``"rot6d"`` or ``"quat"`` (absolute mode only).
+        cameras: names of cameras to render into the observation (``front``, ``rear``,
+            ``left``, ``right``, ``wrist``); none by default.
+        image_size: ``(height, width)`` of rendered images.
+        max_episode_steps: truncation limit (FurnitureBench: 3000; learned policies on
+            one_leg are usually evaluated with 700).
+        shape_variants: ``{part name: variant}`` shape variants, e.g. ``{"leg4": "twisted"}``.
+        sim_config: physics settings (timestep, control rate, OSC gains).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        furniture: str = "square_table",
+        robot: str = "panda",
+        randomness: str = "med",
+        action_mode: str = "absolute",
+        rotation: str = "rot6d",
+        cameras: tuple[str, ...] = (),
+        image_size: tuple[int, int] = (240, 320),
+        max_episode_steps: int = 3000,
+        shape_variants: dict[str, str] | None = None,
+        render_mode: str | None = "rgb_array",
+        sim_config: SimConfig | None = None,
+    ):
+        super().__init__()
+        if action_mode not in ("absolute", "delta"):
+            raise ValueError(f"unknown action_mode {action_mode!r}; choose 'absolute' or 'delta'")
+        if rotation not in ("rot6d", "quat"):
+            raise ValueError(f"unknown rotation {rotation!r}; choose 'rot6d' or 'quat'")
+        from qdp.sim.randomness import level
+
+        level(randomness)  # validates the name
+        for c in cameras:
+            if c not in CAMERA_NAMES:
+                raise ValueError(f"unknown camera {c!r}; choose from {CAMERA_NAMES}")
+        cfg = sim_config or SimConfig()
+        cfg = SimConfig(
+            furniture=furniture, robot=robot, timestep=cfg.timestep, control_hz=cfg.control_hz,
+            osc_every=cfg.osc_every, gains=cfg.gains, shape_variants=dict(shape_variants or {}),
+        )
+        self.sim = AssemblySim(cfg)
+        self.spec = self.sim.spec
+        self.randomness = randomness
+        self.action_mode, self.rotation = action_mode, rotation
+        self.camera_names = tuple(cameras)
+        self.image_size = tuple(image_size)
+        self.max_episode_steps = int(max_episode_steps)
+        self.render_mode = render_mode
+        self.shape_variants = dict(shape_variants or {})
+        self._rig: CameraRig | None = None
+        self._steps = 0
+        self._assembled: dict[int, int] = {}
+
+        nP, nC = self.spec.n_parts, self.spec.n_contacts
+        adim = 8 if (action_mode == "delta" or rotation == "quat") else 10
+        self.action_space = spaces.Box(-np.inf, np.inf, shape=(adim,), dtype=np.float64)
+        f = lambda *shape: spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float64)  # noqa: E731
+        obs = {
+            "robot": spaces.Dict({
+                "ee_pos": f(3), "ee_quat": f(4), "ee_vel": f(6), "gripper_width": f(1),
+                "joint_pos": f(len(self.sim.arm_qpos)), "joint_vel": f(len(self.sim.arm_qpos)),
+            }),
+            "parts": f(nP, 7),
+            "contacts": f(nC, 7),
+            "assembled": spaces.Box(0, 1, shape=(nP,), dtype=np.int8),
+            "engaged": spaces.Box(-1, nP - 1, shape=(nC,), dtype=np.int64),
+        }
+        if cameras:
+            H, W = self.image_size
+            obs["images"] = spaces.Dict({
+                c: spaces.Dict({
+                    "rgb": spaces.Box(0, 255, (H, W, 3), np.uint8),
+                    "depth": spaces.Box(0, np.inf, (H, W), np.float32),
+                    "segmentation": spaces.Box(0, nP + 1, (H, W), np.int32),
+                })
+                for c in cameras
+            })
+        self.observation_space = spaces.Dict(obs)
+
+    # ---------------------------------------------------------------- cameras
+    @property
+    def rig(self) -> CameraRig:
+        if self._rig is None:
+            m = self.sim.model
+            labels = np.zeros(m.ngeom, dtype=np.int32)
+            for i, b in enumerate(self.sim.part_bodies):
+                labels[m.geom_bodyid == b] = i + 1
+            robot_root = m.body("panda_link0").id
+            labels[m.body_rootid[m.geom_bodyid] == robot_root] = self.spec.n_parts + 1
+            self._rig = CameraRig(m, labels, *self.image_size)
+        return self._rig
+
+    def render_camera(self, name: str, **kw) -> CameraFrame:
+        """Render one camera now (any camera of the scene, not only those in the observation)."""
+        return self.rig.render(self.sim.data, name, **kw)
+
+    def camera_calibration(self, name: str) -> dict[str, np.ndarray]:
+        """``{"intrinsics": (3, 3), "cam_to_world": (4, 4)}`` (OpenCV convention)."""
+        return {
+            "intrinsics": self.rig.intrinsics(name),
+            "cam_to_world": self.rig.cam_to_world(self.sim.data, name),
+        }
+
+    def render(self) -> np.ndarray:
+        return self.render_camera("front", depth=False, segmentation=False).rgb
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset to a random layout at the env's randomness.
+
+        Options:
+            ``layout``: ``(P, 3)`` (x, y, yaw) to use instead of sampling.
+            ``assembled``: ``{leg name: hole name}`` legs to start seated in those holes.
+            ``tabletop_in_corner``: start with the tabletop already stabilized.
+        """
+        super().reset(seed=seed)
+        options = dict(options or {})
+        spec = self.spec
+        assembled = {
+            spec.part_id(p): spec.contact_id(c) for p, c in dict(options.pop("assembled", {})).items()
+        }
+        corner = bool(options.pop("tabletop_in_corner", False))
+        layout = options.pop("layout", None)
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; known: layout, assembled, tabletop_in_corner")
+        base = spec.part_id(spec.base)
+        skip = tuple(assembled) + ((base,) if corner else ())
+        if layout is None:
+            layout = sample_layout(spec, self.randomness, self.np_random, skip=skip)
+        layout = np.asarray(layout, dtype=np.float64)
+        if layout.shape != (spec.n_parts, 3):
+            raise ValueError(f"layout must have shape ({spec.n_parts}, 3) of (x, y, yaw), got {layout.shape}")
+        poses = np.array([resting_pose(spec, i, *layout[i]) for i in range(spec.n_parts)])
+        if corner:
+            poses[base] = self.sim.stabilize_target
+        self.sim.reset(poses, assembled=assembled)
+        self._steps = 0
+        self._assembled = P.assembled_pairs(spec, self.sim.scene_state())
+        return self._obs(), self._info(unstable=False, clipped=False, new=[])
+
+    # ------------------------------------------------------------------- step
+    def _parse_action(self, action) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(
+                f"action has shape {a.shape}, expected {self.action_space.shape} "
+                f"(action_mode={self.action_mode!r}, rotation={self.rotation!r}; see qdp.sim.env)"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN or infinite values: {a}")
+        grip = bool(a[-1] > 0)
+        if self.action_mode == "delta":
+            T = self.sim.ee_pose()
+            pos = T[:3, 3] + a[:3]
+            dq = quat_normalize(np.array([a[6], a[3], a[4], a[5]]))  # xyzw -> wxyz
+            R = quat_to_mat(dq) @ T[:3, :3]
+        elif self.rotation == "quat":
+            pos, R = a[:3], quat_to_mat(a[3:7])
+        else:
+            pos, R = a[:3], mat_from_rot6d(a[3:9])
+        clipped_pos = np.clip(pos, WORKSPACE_LIMITS[:, 0], WORKSPACE_LIMITS[:, 1])
+        return clipped_pos, R, grip, bool(np.any(clipped_pos != pos))
+
+    def step(self, action):
+        pos, R, grip, clipped = self._parse_action(action)
+        self.sim.set_target(pos, R, grip)
+        unstable, new = False, []
+        try:
+            new = self.sim.control_step()
+        except SimulationUnstable:
+            unstable = True
+        self._steps += 1
+        before = set(self._assembled)
+        state = self.sim.scene_state()
+        self._assembled = P.assembled_pairs(self.spec, state) if not unstable else {}
+        targets = {self.spec.part_id(n) for n in self.spec.targets}
+        reward = float(len((set(self._assembled) - before) & targets))
+        success = (not unstable) and P.task_success(self.spec, state)
+        terminated = success or unstable
+        truncated = (not terminated) and self._steps >= self.max_episode_steps
+        return self._obs(), reward, terminated, truncated, self._info(unstable, clipped, new, success)
+
+    # --------------------------------------------------------------- reading
+    def _obs(self) -> dict:
+        sim = self.sim
+        T = sim.ee_pose()
+        d = sim.data
+        parts = sim.part_poses()
+        contacts = sim.contact_poses()
+        assembled = np.zeros(self.spec.n_parts, dtype=np.int8)
+        for i in self._assembled:
+            assembled[i] = 1
+        obs = {
+            "robot": {
+                "ee_pos": T[:3, 3].copy(),
+                "ee_quat": mat_to_quat(T[:3, :3]),
+                "ee_vel": sim.ee_velocity(),
+                "gripper_width": np.array([sim.gripper_width()]),
+                "joint_pos": d.qpos[sim.arm_qpos].copy(),
+                "joint_vel": d.qvel[sim.arm_dofs].copy(),
+            },
+            "parts": np.array([np.concatenate([p[:3, 3], mat_to_quat(p[:3, :3])]) for p in parts]),
+            "contacts": np.array([np.concatenate([c[:3, 3], mat_to_quat(c[:3, :3])]) for c in contacts]),
+            "assembled": assembled,
+            "engaged": sim.threads.engaged.copy(),
+        }
+        if self.camera_names:
+            obs["images"] = {}
+            for c in self.camera_names:
+                fr = self.render_camera(c)
+                obs["images"][c] = {"rgb": fr.rgb, "depth": fr.depth, "segmentation": fr.segmentation}
+        return obs
+
+    def _info(self, unstable: bool, clipped: bool, new: list, success: bool = False) -> dict:
+        names = self.spec
+        return {
+            "success": bool(success),
+            "assembled": {names.parts[i].name: names.contacts[j].name for i, j in self._assembled.items()},
+            "new_engagements": [(names.parts[i].name, names.contacts[j].name) for i, j in new],
+            "sim_unstable": bool(unstable),
+            "action_clipped": bool(clipped),
+            "steps": self._steps,
+        }
+
+    def scene_state(self) -> P.SceneState:
+        """The predicates' view of the current state (privileged)."""
+        return self.sim.scene_state()
+
+    # ------------------------------------------------------- state, perturbation
+    def get_state(self) -> np.ndarray:
+        """Full simulator state vector (see :meth:`AssemblySim.get_state`)."""
+        return self.sim.get_state()
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Restore a state from :meth:`get_state`; episode bookkeeping follows the state."""
+        self.sim.set_state(state)
+        self._assembled = P.assembled_pairs(self.spec, self.sim.scene_state())
+
+    def push_part(self, part: str, linear_velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0)) -> None:
+        """Perturbation: add a velocity kick (world frame, m/s and rad/s) to a part, e.g. to
+        push the tabletop mid-episode. Engaged legs follow through their threads."""
+        i = self.spec.part_id(part)
+        a = self.sim.part_dofs[i]
+        d = self.sim.data
+        d.qvel[a:a + 3] += np.asarray(linear_velocity, dtype=np.float64)
+        R = d.xmat[self.sim.part_bodies[i]].reshape(3, 3)
+        d.qvel[a + 3:a + 6] += R.T @ np.asarray(angular_velocity, dtype=np.float64)  # body frame
+
+    def close(self):
+        if self._rig is not None:
+            self._rig.close()
+            self._rig = None
+
+
+def rot6d_action(pos, R, grip: float) -> np.ndarray:
+    """Build an absolute ``(10,)`` action from a position, a rotation matrix and a grip."""
+    return np.concatenate([np.asarray(pos, dtype=np.float64), rot6d_from_mat(R), [float(grip)]])

@@ -1,0 +1,120 @@
+"""Initial layouts of the parts: FurnitureBench's low / med / high randomness.
+
+* ``low``: every part's default pose perturbed by up to +-1.5 cm and +-15 degrees of yaw;
+* ``med``: +-5 cm and +-45 degrees;
+* ``high``: one of three stored layouts (``HIGH_LAYOUTS``), as FurnitureBench does.
+
+Poses are resampled until no two parts' footprints overlap (with a margin that leaves room
+for the fingers), no part touches the fixture and every part's centre lies in FurnitureBench's
+workspace. Sampling uses only the ``numpy.random.Generator`` it is given, so a seed fixes the
+layout exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from qdp.assembly.furniture import FurnitureSpec
+from qdp.sim.scene import WORKSPACE_X, WORKSPACE_Y, FixtureSpec
+
+
+@dataclass(frozen=True)
+class RandomnessLevel:
+    name: str
+    pos: float  # m, half-range of the uniform position noise per axis
+    yaw: float  # rad, half-range of the uniform yaw noise
+
+
+LEVELS = {
+    "low": RandomnessLevel("low", 0.015, np.deg2rad(15.0)),
+    "med": RandomnessLevel("med", 0.05, np.deg2rad(45.0)),
+    "high": RandomnessLevel("high", 0.0, 0.0),
+}
+
+# Default (x, y, yaw) of the square table's parts in the world frame: tabletop in the middle
+# of the workspace, the four legs standing in a row on the robot's side.
+DEFAULT_LAYOUT = np.array(
+    [
+        [0.555, -0.02, 0.0],
+        [0.405, -0.165, 0.0],
+        [0.405, -0.075, 0.0],
+        [0.405, 0.075, 0.0],
+        [0.405, 0.165, 0.0],
+    ]
+)
+
+# "High" randomness: three stored scattered layouts (x, y, yaw per part).
+HIGH_LAYOUTS = np.array(
+    [
+        [[0.52, -0.09, 0.61], [0.42, 0.12, -0.52], [0.62, 0.11, 0.33], [0.40, -0.03, 0.71], [0.45, -0.19, -0.24]],
+        [[0.55, 0.03, -0.58], [0.40, -0.18, 0.44], [0.63, -0.15, -0.67], [0.41, 0.18, 0.12], [0.38, -0.05, -0.41]],
+        [[0.50, -0.06, 0.27], [0.64, 0.12, 0.55], [0.39, 0.14, -0.30], [0.62, -0.17, 0.18], [0.40, -0.19, -0.62]],
+    ]
+)
+
+PART_MARGIN = 0.012  # m between footprints: room for a finger
+MAX_TRIES = 1000
+
+
+def level(name: str) -> RandomnessLevel:
+    try:
+        return LEVELS[name]
+    except KeyError:
+        raise ValueError(f"unknown randomness {name!r}; choose one of {sorted(LEVELS)}") from None
+
+
+def _corners(spec: FurnitureSpec, i: int, x: float, y: float, yaw: float) -> np.ndarray:
+    hx, _, hz = spec.parts[i].half_extents  # footprint half sizes (part x, part z)
+    c, s = np.cos(yaw), np.sin(yaw)
+    # Upright parts: part x -> world x, part z -> world -y before the yaw.
+    local = np.array([[hx, hz], [hx, -hz], [-hx, -hz], [-hx, hz]])
+    ax = np.array([c, s])
+    ay = np.array([-s, c])
+    return np.array([x, y]) + local[:, :1] * ax + (-local[:, 1:]) * ay
+
+
+def _separated(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
+    """Separating-axis test of two convex polygons ``(4, 2)`` with a margin, m."""
+    for poly in (a, b):
+        for k in range(len(poly)):
+            e = poly[(k + 1) % len(poly)] - poly[k]
+            n = np.array([-e[1], e[0]]) / np.linalg.norm(e)
+            pa, pb = a @ n, b @ n
+            if pa.max() + margin <= pb.min() or pb.max() + margin <= pa.min():
+                return True
+    return False
+
+
+def layout_ok(spec: FurnitureSpec, layout: np.ndarray, fixture: FixtureSpec = FixtureSpec(),
+              skip: tuple[int, ...] = ()) -> bool:
+    """Whether a ``(P, 3)`` (x, y, yaw) layout is valid; parts in ``skip`` are ignored."""
+    polys = {i: _corners(spec, i, *layout[i]) for i in range(len(layout)) if i not in skip}
+    fx, fy = fixture.corner
+    for i, p in polys.items():
+        x, y = layout[i, :2]
+        if not (WORKSPACE_X[0] <= x <= WORKSPACE_X[1] and WORKSPACE_Y[0] <= y <= WORKSPACE_Y[1]):
+            return False
+        if p[:, 0].max() > fx - 0.002 or p[:, 1].max() > fy - 0.002:
+            return False
+    keys = sorted(polys)
+    for a in range(len(keys)):
+        for b in range(a + 1, len(keys)):
+            if not _separated(polys[keys[a]], polys[keys[b]], PART_MARGIN):
+                return False
+    return True
+
+
+def sample_layout(spec: FurnitureSpec, randomness: str, rng: np.random.Generator,
+                  skip: tuple[int, ...] = ()) -> np.ndarray:
+    """A valid ``(P, 3)`` layout of (x m, y m, yaw rad) for every part of ``spec``."""
+    lv = level(randomness)
+    if lv.name == "high":
+        return HIGH_LAYOUTS[int(rng.integers(len(HIGH_LAYOUTS)))].copy()
+    for _ in range(MAX_TRIES):
+        noise = rng.uniform(-1.0, 1.0, size=DEFAULT_LAYOUT.shape)
+        layout = DEFAULT_LAYOUT + noise * np.array([lv.pos, lv.pos, lv.yaw])
+        if layout_ok(spec, layout, skip=skip):
+            return layout
+    raise RuntimeError(f"no valid layout found in {MAX_TRIES} draws at {randomness!r} randomness")
