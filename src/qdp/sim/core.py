@@ -44,7 +44,7 @@ class SimConfig:
     robot: str = "panda"
     timestep: float = 0.002
     control_hz: float = 10.0
-    osc_every: int = 5
+    osc_every: int = 10
     gains: OSCGains = OSCGains()
     shape_variants: dict[str, str] = field(default_factory=dict)
 
@@ -267,6 +267,26 @@ class AssemblySim:
             for ga, bb in ((g2, b1), (g1, b2)):
                 parts = self._geom_part[ga[bb == fb]]
                 out[parts[parts >= 0], f] = True
+        return out
+
+    def assembled_pairs(self) -> dict[int, int]:
+        """``{part id: contact id}`` of legs assembled in the hole they are engaged in.
+
+        Equivalent to :func:`qdp.assembly.predicates.assembled_pairs` here, since a peg cannot
+        pass a hole's thread entry without engaging, but checks only engaged pairs.
+        """
+        from qdp.assembly.predicates import relative_pose, within_assembly_tolerance
+
+        out = {}
+        base = self.part_bodies[self.spec.part_id(self.spec.base)]
+        Tb = _body_pose(self.data, base)
+        for j, i in enumerate(self.threads.engaged):
+            if i < 0:
+                continue
+            rel = relative_pose(Tb, _body_pose(self.data, self.part_bodies[i]))
+            target = self.spec.contacts[j].pose
+            if within_assembly_tolerance(self.spec, rel, target, self.spec.parts[i].symmetry):
+                out[int(i)] = j
         return out
 
     def scene_state(self) -> SceneState:

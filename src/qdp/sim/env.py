@@ -105,6 +105,7 @@ class AssemblyEnv(gym.Env):
         self._rig: CameraRig | None = None
         self._steps = 0
         self._assembled: dict[int, int] = {}
+        self._targets = {self.spec.part_id(n) for n in self.spec.targets}
 
         nP, nC = self.spec.n_parts, self.spec.n_contacts
         adim = 8 if (action_mode == "delta" or rotation == "quat") else 10
@@ -190,7 +191,7 @@ class AssemblyEnv(gym.Env):
             poses[base] = self.sim.stabilize_target
         self.sim.reset(poses, assembled=assembled)
         self._steps = 0
-        self._assembled = P.assembled_pairs(spec, self.sim.scene_state())
+        self._assembled = self.sim.assembled_pairs()
         return self._obs(), self._info(unstable=False, clipped=False, new=[])
 
     # ------------------------------------------------------------------- step
@@ -226,11 +227,9 @@ class AssemblyEnv(gym.Env):
             unstable = True
         self._steps += 1
         before = set(self._assembled)
-        state = self.sim.scene_state()
-        self._assembled = P.assembled_pairs(self.spec, state) if not unstable else {}
-        targets = {self.spec.part_id(n) for n in self.spec.targets}
-        reward = float(len((set(self._assembled) - before) & targets))
-        success = (not unstable) and P.task_success(self.spec, state)
+        self._assembled = self.sim.assembled_pairs() if not unstable else {}
+        reward = float(len((set(self._assembled) - before) & self._targets))
+        success = (not unstable) and self._targets <= set(self._assembled)
         terminated = success or unstable
         truncated = (not terminated) and self._steps >= self.max_episode_steps
         return self._obs(), reward, terminated, truncated, self._info(unstable, clipped, new, success)
@@ -240,7 +239,6 @@ class AssemblyEnv(gym.Env):
         sim = self.sim
         T = sim.ee_pose()
         d = sim.data
-        parts = sim.part_poses()
         contacts = sim.contact_poses()
         assembled = np.zeros(self.spec.n_parts, dtype=np.int8)
         for i in self._assembled:
@@ -254,7 +252,7 @@ class AssemblyEnv(gym.Env):
                 "joint_pos": d.qpos[sim.arm_qpos].copy(),
                 "joint_vel": d.qvel[sim.arm_dofs].copy(),
             },
-            "parts": np.array([np.concatenate([p[:3, 3], mat_to_quat(p[:3, :3])]) for p in parts]),
+            "parts": np.concatenate([d.xpos[sim.part_bodies], d.xquat[sim.part_bodies]], axis=1),
             "contacts": np.array([np.concatenate([c[:3, 3], mat_to_quat(c[:3, :3])]) for c in contacts]),
             "assembled": assembled,
             "engaged": sim.threads.engaged.copy(),
@@ -289,7 +287,7 @@ class AssemblyEnv(gym.Env):
     def set_state(self, state: np.ndarray) -> None:
         """Restore a state from :meth:`get_state`; episode bookkeeping follows the state."""
         self.sim.set_state(state)
-        self._assembled = P.assembled_pairs(self.spec, self.sim.scene_state())
+        self._assembled = self.sim.assembled_pairs()
 
     def push_part(self, part: str, linear_velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0)) -> None:
         """Perturbation: add a velocity kick (world frame, m/s and rad/s) to a part, e.g. to

@@ -87,16 +87,30 @@ def _separated(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
     return False
 
 
+def fixture_footprints(fixture: FixtureSpec) -> list[np.ndarray]:
+    """``(4, 2)`` xy footprints of the fixture's front and side walls (as in the scene)."""
+    fx, fy = fixture.corner
+    t = fixture.thickness
+
+    def rect(x0, x1, y0, y1):
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+
+    return [
+        rect(fx, fx + t, fy - fixture.front_length, fy),
+        rect(fx - fixture.side_length + t, fx + t, fy, fy + t),
+    ]
+
+
 def layout_ok(spec: FurnitureSpec, layout: np.ndarray, fixture: FixtureSpec = FixtureSpec(),
               skip: tuple[int, ...] = ()) -> bool:
     """Whether a ``(P, 3)`` (x, y, yaw) layout is valid; parts in ``skip`` are ignored."""
     polys = {i: _corners(spec, i, *layout[i]) for i in range(len(layout)) if i not in skip}
-    fx, fy = fixture.corner
+    walls = fixture_footprints(fixture)
     for i, p in polys.items():
         x, y = layout[i, :2]
         if not (WORKSPACE_X[0] <= x <= WORKSPACE_X[1] and WORKSPACE_Y[0] <= y <= WORKSPACE_Y[1]):
             return False
-        if p[:, 0].max() > fx - 0.002 or p[:, 1].max() > fy - 0.002:
+        if not all(_separated(p, w, 0.002) for w in walls):
             return False
     keys = sorted(polys)
     for a in range(len(keys)):

@@ -57,10 +57,10 @@ class CameraSpec:
 
 
 DEFAULT_CAMERAS = (
-    CameraSpec("front", (1.05, 0.0, 0.55), (0.50, 0.0, 0.02)),
-    CameraSpec("rear", (0.05, -0.55, 0.65), (0.52, 0.02, 0.02)),
-    CameraSpec("left", (0.55, 0.65, 0.50), (0.52, 0.0, 0.02)),
-    CameraSpec("right", (0.55, -0.70, 0.50), (0.52, 0.0, 0.02)),
+    CameraSpec("front", (0.98, -0.12, 0.42), (0.50, 0.0, 0.03)),
+    CameraSpec("rear", (0.10, -0.50, 0.55), (0.50, 0.02, 0.03)),
+    CameraSpec("left", (0.50, 0.62, 0.42), (0.50, 0.0, 0.03)),
+    CameraSpec("right", (0.55, -0.62, 0.40), (0.50, 0.0, 0.03)),
 )
 WRIST_CAMERA = "wrist"
 
@@ -317,7 +317,7 @@ def build_scene_xml(
   </default>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.82 0.82 0.80" rgb2="0.76 0.76 0.74" width="512" height="512"/>
-    <material name="tablemat" texture="grid" texrepeat="8 8" reflectance="0.05"/>
+    <material name="tablemat" texture="grid" texrepeat="8 8" reflectance="0"/>
     <material name="wood" rgba="0.86 0.72 0.52 1"/>
     <material name="leg" rgba="0.93 0.88 0.78 1"/>
     {robot.assets_xml}

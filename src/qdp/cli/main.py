@@ -1,0 +1,78 @@
+"""The ``qdp`` command line. Sub-commands stay thin: they parse, call the library, print."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from qdp.evaluation.demo import run_hardcoded_demo
+
+    size = tuple(int(v) for v in args.size.lower().split("x"))[::-1]  # WxH -> (H, W)
+    summary = run_hardcoded_demo(
+        args.out, seed=args.seed, hole=args.hole, cameras=tuple(args.cameras.split(",")),
+        image_size=size, video=not args.no_video,
+    )
+    print(json.dumps(summary, indent=2))
+    return 0 if summary["success"] else 1
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    """Write a PNG of each camera at reset, to look at a scene."""
+    from pathlib import Path
+
+    import imageio.v2 as imageio
+    import numpy as np
+
+    from qdp.sim.env import AssemblyEnv
+
+    env = AssemblyEnv(furniture=args.furniture, randomness=args.randomness, image_size=(480, 640))
+    env.reset(seed=args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for cam in args.cameras.split(","):
+        fr = env.render_camera(cam)
+        seg = (fr.segmentation * (255 // (env.spec.n_parts + 1))).astype(np.uint8)
+        img = np.concatenate([fr.rgb, np.repeat(seg[..., None], 3, axis=2)], axis=1)
+        imageio.imwrite(out / f"{cam}.png", img)
+        print(out / f"{cam}.png")
+    env.close()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="qdp", description="Query-Centric Diffusion Policy for furniture assembly")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="run the main job: one_leg assembled by the hard-coded motion, video + summary")
+    d.add_argument("--out", default="outputs/demo", help="output folder (default: outputs/demo)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--hole", default="hole3", help="hole to screw leg4 into (hole1..hole4)")
+    d.add_argument("--cameras", default="front,right", help="comma-separated cameras for the video")
+    d.add_argument("--size", default="320x240", help="per-camera video size WxH")
+    d.add_argument("--no-video", action="store_true", help="skip rendering (summary only)")
+    d.set_defaults(func=_cmd_demo)
+
+    r = sub.add_parser("render", help="write PNGs (RGB | segmentation) of the scene's cameras at reset")
+    r.add_argument("--furniture", default="square_table", choices=["square_table", "one_leg"])
+    r.add_argument("--randomness", default="med", choices=["low", "med", "high"])
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--cameras", default="front,rear,left,right,wrist")
+    r.add_argument("--out", default="outputs/render")
+    r.set_defaults(func=_cmd_render)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ValueError, KeyError) as e:
+        print(f"qdp {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

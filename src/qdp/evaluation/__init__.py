@@ -1,0 +1,1 @@
+"""Roll-outs, metrics, videos and result tables."""
