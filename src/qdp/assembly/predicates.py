@@ -56,9 +56,9 @@ class SkillTolerances:
     stabilize_yaw: float = np.deg2rad(5.0)
     stabilize_tilt: float = np.deg2rad(5.0)
     grasp_lift: float = 0.010
-    grasp_axial: float = 0.020
+    grasp_axial: float = 0.015
     grasp_radial: float = 0.012
-    grasp_point: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0))
+    grasp_point: tuple[float, float, float] = field(default=(0.0, 0.015, 0.0))
 
 
 def _symmetric_rotations(order: int) -> list[np.ndarray]:

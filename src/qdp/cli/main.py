@@ -34,7 +34,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     for cam in args.cameras.split(","):
         fr = env.render_camera(cam)
-        seg = (fr.segmentation * (255 // (env.spec.n_parts + 1))).astype(np.uint8)
+        seg = (fr.segmentation * (255 // (env.furniture.n_parts + 1))).astype(np.uint8)
         img = np.concatenate([fr.rgb, np.repeat(seg[..., None], 3, axis=2)], axis=1)
         imageio.imwrite(out / f"{cam}.png", img)
         print(out / f"{cam}.png")

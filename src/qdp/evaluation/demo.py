@@ -44,7 +44,7 @@ def run_hardcoded_demo(
     out_dir = Path(out_dir)
     env = AssemblyEnv(furniture="one_leg", randomness="low", image_size=image_size, max_episode_steps=max_steps)
     obs, info = env.reset(seed=seed, options={"tabletop_in_corner": True})
-    spec = env.spec
+    spec = env.furniture
     leg, hole_id = spec.part_id("leg4"), spec.contact_id(hole)
     motion = HardcodedScrewMotion(spec, leg, hole_id)
     t0 = time.perf_counter()

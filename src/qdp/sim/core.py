@@ -209,21 +209,28 @@ class AssemblySim:
         cfg = self.config
         self._apply_gripper()
         new = []
+        warnings_before = self._warnings()
         for _ in range(cfg.substeps // cfg.osc_every):
             d.ctrl[self.arm_act] = self.osc.torque(self.target_pos, self.target_mat)
             mujoco.mj_step(m, d, cfg.osc_every)
             new += self.threads.update(d)
-        self._check_stable()
+        self._check_stable(warnings_before)
+        # Bring positions, contacts and sites in line with the integrated state, so that what
+        # is observed (and recorded) is exactly what get_state() would restore.
+        mujoco.mj_forward(m, d)
         return new
 
-    def _check_stable(self) -> None:
+    _BAD = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+
+    def _warnings(self) -> int:
+        return sum(int(self.data.warning[w].number) for w in self._BAD)
+
+    def _check_stable(self, warnings_before: int) -> None:
         d = self.data
-        bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
-        if bad or not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel)):
+        # MuJoCo resets the data when it meets a non-finite state; its warning counters say so.
+        if self._warnings() > warnings_before or not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel)):
             self.unstable = True
-            raise SimulationUnstable(
-                f"physics diverged at t={d.time:.3f} s (non-finite state or bad accelerations)"
-            )
+            raise SimulationUnstable("physics diverged (non-finite or huge positions, velocities or accelerations)")
 
     # ---------------------------------------------------------------- reading
     def part_poses(self) -> np.ndarray:

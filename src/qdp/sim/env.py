@@ -94,7 +94,7 @@ class AssemblyEnv(gym.Env):
             osc_every=cfg.osc_every, gains=cfg.gains, shape_variants=dict(shape_variants or {}),
         )
         self.sim = AssemblySim(cfg)
-        self.spec = self.sim.spec
+        self.furniture = self.sim.spec  # the FurnitureSpec (gymnasium owns `spec`)
         self.randomness = randomness
         self.action_mode, self.rotation = action_mode, rotation
         self.camera_names = tuple(cameras)
@@ -105,9 +105,9 @@ class AssemblyEnv(gym.Env):
         self._rig: CameraRig | None = None
         self._steps = 0
         self._assembled: dict[int, int] = {}
-        self._targets = {self.spec.part_id(n) for n in self.spec.targets}
+        self._targets = {self.furniture.part_id(n) for n in self.furniture.targets}
 
-        nP, nC = self.spec.n_parts, self.spec.n_contacts
+        nP, nC = self.furniture.n_parts, self.furniture.n_contacts
         adim = 8 if (action_mode == "delta" or rotation == "quat") else 10
         self.action_space = spaces.Box(-np.inf, np.inf, shape=(adim,), dtype=np.float64)
         f = lambda *shape: spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float64)  # noqa: E731
@@ -142,7 +142,7 @@ class AssemblyEnv(gym.Env):
             for i, b in enumerate(self.sim.part_bodies):
                 labels[m.geom_bodyid == b] = i + 1
             robot_root = m.body("panda_link0").id
-            labels[m.body_rootid[m.geom_bodyid] == robot_root] = self.spec.n_parts + 1
+            labels[m.body_rootid[m.geom_bodyid] == robot_root] = self.furniture.n_parts + 1
             self._rig = CameraRig(m, labels, *self.image_size)
         return self._rig
 
@@ -171,7 +171,7 @@ class AssemblyEnv(gym.Env):
         """
         super().reset(seed=seed)
         options = dict(options or {})
-        spec = self.spec
+        spec = self.furniture
         assembled = {
             spec.part_id(p): spec.contact_id(c) for p, c in dict(options.pop("assembled", {})).items()
         }
@@ -240,7 +240,7 @@ class AssemblyEnv(gym.Env):
         T = sim.ee_pose()
         d = sim.data
         contacts = sim.contact_poses()
-        assembled = np.zeros(self.spec.n_parts, dtype=np.int8)
+        assembled = np.zeros(self.furniture.n_parts, dtype=np.int8)
         for i in self._assembled:
             assembled[i] = 1
         obs = {
@@ -265,7 +265,7 @@ class AssemblyEnv(gym.Env):
         return obs
 
     def _info(self, unstable: bool, clipped: bool, new: list, success: bool = False) -> dict:
-        names = self.spec
+        names = self.furniture
         return {
             "success": bool(success),
             "assembled": {names.parts[i].name: names.contacts[j].name for i, j in self._assembled.items()},
@@ -292,7 +292,7 @@ class AssemblyEnv(gym.Env):
     def push_part(self, part: str, linear_velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0)) -> None:
         """Perturbation: add a velocity kick (world frame, m/s and rad/s) to a part, e.g. to
         push the tabletop mid-episode. Engaged legs follow through their threads."""
-        i = self.spec.part_id(part)
+        i = self.furniture.part_id(part)
         a = self.sim.part_dofs[i]
         d = self.sim.data
         d.qvel[a:a + 3] += np.asarray(linear_velocity, dtype=np.float64)

@@ -22,6 +22,7 @@ ROBOT_BIT = 1
 PART_BIT = 2
 PEG_BIT = 4
 WORLD_BIT = 8
+FOOT_BIT = 16
 
 
 @dataclass(frozen=True)

@@ -7,9 +7,12 @@ origin facing +x. FurnitureBench's base-tag frame maps to the world by
 ``y in [-0.21, 0.21]`` here. The corner fixture (a front and a left wall) stands at the far
 +y corner, where FurnitureBench pushes the tabletop.
 
-Collision geometry is built from primitives (boxes, cylinders), and filtered with four bits
-(:mod:`qdp.sim.robots`): ``ROBOT``, ``PART`` (part bodies), ``PEG`` (threaded pegs) and
-``WORLD`` (table, fixture). A tabletop has one box that touches everything except pegs, and,
+Collision geometry is built from primitives (boxes, cylinders), and filtered with five bits
+(:mod:`qdp.sim.robots`): ``ROBOT``, ``PART`` (part bodies), ``PEG`` (threaded pegs), ``FOOT``
+(a thin square pad at each peg's end) and ``WORLD`` (table, fixture). A peg's cylinder meets
+holes, fingers, other pegs and leg bodies; a leg stands on the table on its foot, because
+MuJoCo 4.0's cylinder-plane collision loses contacts for a cylinder standing on its end
+(with any yaw, or with its axis anti-parallel to the plane normal: the leg sinks). A tabletop has one box that touches everything except pegs, and,
 for the pegs only, its slab rebuilt around four square holes with a thread-entry floor in
 each. So pegs pass into holes while the rest of the scene sees a plain box, and the number of
 contacts stays small.
@@ -27,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind
-from qdp.sim.robots import PART_BIT, PEG_BIT, ROBOT_BIT, WORLD_BIT, RobotSpec
+from qdp.sim.robots import FOOT_BIT, PART_BIT, PEG_BIT, ROBOT_BIT, WORLD_BIT, RobotSpec
 
 TAG_ORIGIN_X = 0.3015
 WORKSPACE_X = (TAG_ORIGIN_X + 0.07, TAG_ORIGIN_X + 0.37)
@@ -176,6 +179,7 @@ def _leg_xml(spec: FurnitureSpec, i: int, mesh_name: str, variant: str = "nomina
     end = _peg_end_offset(spec)
     body_bottom, top = leg_body_span(spec)
     peg_half = 0.5 * th.peg_length
+    foot = th.peg_radius / np.sqrt(2.0)  # square inscribed in the peg's end
     hw = part.half_extents[0]
     aff = ROBOT_BIT | PART_BIT | PEG_BIT | WORLD_BIT
     col_attr = (f'contype="{PART_BIT}" conaffinity="{aff}" group="3" '
@@ -202,8 +206,10 @@ def _leg_xml(spec: FurnitureSpec, i: int, mesh_name: str, variant: str = "nomina
       <geom name="{part.name}_visual" type="mesh" mesh="{mesh_name}" contype="0" conaffinity="0" group="2" mass="0" material="leg"/>
       {col}
       <geom name="{part.name}_peg" type="cylinder" pos="0 {-end + peg_half:.6g} 0" quat="0.7071068 -0.7071068 0 0"
-            size="{th.peg_radius} {peg_half:.6g}" contype="{PEG_BIT}" conaffinity="{ROBOT_BIT | PEG_BIT | WORLD_BIT}"
+            size="{th.peg_radius} {peg_half:.6g}" contype="{PEG_BIT}" conaffinity="{PEG_BIT}"
             group="3" mass="{part.mass * 0.15:.6g}" friction="{part.friction} 0.005 0.0001"/>
+      <geom name="{part.name}_foot" type="box" pos="0 {-end + 0.0005:.6g} 0" size="{foot:.6g} 0.0005 {foot:.6g}"
+            contype="{FOOT_BIT}" conaffinity="{WORLD_BIT}" group="3" mass="0" friction="{part.friction} 0.005 0.0001"/>
       <site name="{part.name}_grasp" pos="0 0 0" size="0.004" rgba="0 1 0 1" group="4"/>
       <site name="{part.name}_peg_end" pos="0 {-end:.6g} 0" size="0.003" rgba="0 0 1 1" group="4"/>"""
 
@@ -310,7 +316,7 @@ def build_scene_xml(
   </visual>
   <default>
     <default class="world">
-      <geom contype="{WORLD_BIT}" conaffinity="{PART_BIT | PEG_BIT}" friction="0.10 0.005 0.0001"
+      <geom contype="{WORLD_BIT}" conaffinity="{PART_BIT | FOOT_BIT}" friction="0.10 0.005 0.0001"
             priority="1" rgba="0.35 0.35 0.40 1"/>
     </default>
     {robot.defaults_xml}

@@ -64,9 +64,12 @@ class Threads:
             )
         self.peg_end_sites = np.array([model.site(f"{spec.parts[i].name}_peg_end").id for i in self.legs])
         self.hole_sites = np.array([model.site(c.name).id for c in spec.contacts])
-        self.peg_geoms = {i: model.geom(f"{spec.parts[i].name}_peg").id for i in self.legs}
-        self._peg_contype = {i: int(model.geom_contype[g]) for i, g in self.peg_geoms.items()}
-        self._peg_conaff = {i: int(model.geom_conaffinity[g]) for i, g in self.peg_geoms.items()}
+        # Geoms switched off while engaged: the peg and its foot.
+        self.peg_geoms = {
+            i: [model.geom(f"{spec.parts[i].name}_{g}").id for g in ("peg", "foot")] for i in self.legs
+        }
+        self._peg_contype = {i: [int(model.geom_contype[g]) for g in gs] for i, gs in self.peg_geoms.items()}
+        self._peg_conaff = {i: [int(model.geom_conaffinity[g]) for g in gs] for i, gs in self.peg_geoms.items()}
         th = spec.thread
         leg = spec.parts[self.legs[0]]
         self.peg_end = leg.half_extents[1] - leg.bbox_center[1]
@@ -110,10 +113,11 @@ class Threads:
 
     def _apply_collisions(self) -> None:
         engaged = set(int(i) for i in self.engaged if i >= 0)
-        for i, g in self.peg_geoms.items():
+        for i, gs in self.peg_geoms.items():
             on = i not in engaged
-            self.model.geom_contype[g] = self._peg_contype[i] if on else 0
-            self.model.geom_conaffinity[g] = self._peg_conaff[i] if on else 0
+            for g, ct, ca in zip(gs, self._peg_contype[i], self._peg_conaff[i]):
+                self.model.geom_contype[g] = ct if on else 0
+                self.model.geom_conaffinity[g] = ca if on else 0
 
     def _write_weld(self, eq: int, rel: np.ndarray) -> None:
         ed = self.model.eq_data[eq]
