@@ -66,7 +66,9 @@ class CameraRig:
                 raise RuntimeError(
                     f"could not create an offscreen renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {e}. "
                     "Headless rendering needs EGL (Debian: libegl1 libgl1-mesa-dri) or OSMesa "
-                    "(libosmesa6, then MUJOCO_GL=osmesa); the README's set-up installs them."
+                    "(libosmesa6, then MUJOCO_GL=osmesa); the README's set-up installs them. MuJoCo "
+                    "reads MUJOCO_GL when it is first imported: import qdp before mujoco, or set it "
+                    "in the environment."
                 ) from e
         return self._renderer
 

@@ -70,9 +70,31 @@ class OperationalSpaceController:
         self.null_qpos = np.asarray(null_qpos, dtype=np.float64)
         self.arm_qpos = np.array([model.jnt_qposadr[model.dof_jntid[d]] for d in self.arm_dofs])
         self.gains = gains
+        t = self.tree_dofs
+        contiguous = np.array_equal(t, np.arange(t[0], t[-1] + 1))
+        self._tree = slice(int(t[0]), int(t[-1]) + 1) if contiguous else t  # views when possible
+        self._A = np.zeros((6, 6))
+        self._e = np.zeros(6)
+        self._y = np.zeros(6)
+        self._r = np.zeros(3)
+        self._quat = np.zeros(4)
+        self._target_pos = np.zeros(3)
+        self._target_quat = np.array([1.0, 0.0, 0.0, 0.0])
+        self._tau0 = np.zeros(len(t))
+        self._reg = 1e-6 * np.eye(6)
+        self._neg_limits = -self.torque_limits
+        ait = self._arm_in_tree
+        if np.array_equal(ait, np.arange(ait[0], ait[-1] + 1)):
+            self._arm_in_tree = slice(int(ait[0]), int(ait[-1]) + 1)
+        # Views into the MjData buffers, created once (their addresses never change).
+        self._xpos = data.site_xpos[site_id]
+        self._xmat = data.site_xmat[site_id]
+        self._qvel_tree = data.qvel[self._tree]
+        a_q, a_d = self.arm_qpos, self.arm_dofs
+        self._qpos_arm = data.qpos[a_q[0]:a_q[-1] + 1] if np.array_equal(a_q, np.arange(a_q[0], a_q[-1] + 1)) else None
+        self._arm_slice = slice(int(a_d[0]), int(a_d[-1]) + 1) if np.array_equal(a_d, np.arange(a_d[0], a_d[-1] + 1)) else a_d
         self._jac = np.zeros((6, model.nv))
         self._minvjt = np.zeros((6, model.nv))
-        self._reg = 1e-6 * np.eye(6)
         kd_pos = 2.0 * gains.damping_ratio * np.sqrt(gains.kp_pos)
         kd_rot = 2.0 * gains.damping_ratio * np.sqrt(gains.kp_rot)
         self._kp = np.array([gains.kp_pos] * 3 + [gains.kp_rot] * 3)
@@ -80,43 +102,56 @@ class OperationalSpaceController:
         self._kp_null = gains.kp_null
         self._kd_null = 2.0 * np.sqrt(gains.kp_null)
 
-    def torque(self, target_pos: np.ndarray, target_mat: np.ndarray) -> np.ndarray:
+    def set_target(self, target_pos: np.ndarray, target_mat: np.ndarray) -> None:
+        """Target pose of the site: ``(3,)`` world position (m), ``(3, 3)`` world rotation."""
+        self._target_pos[:] = target_pos
+        mujoco.mju_mat2Quat(self._target_quat, np.ascontiguousarray(target_mat, dtype=np.float64).ravel())
+
+    def torque(self, target_pos: np.ndarray | None = None, target_mat: np.ndarray | None = None) -> np.ndarray:
         """Joint torques ``(n,)`` (N m, clipped to the limits) towards the target pose.
 
         Uses the mass-matrix factorisation of the last physics step (``mj_solveM``), so the
-        coupling of the arm with its fingers is exact and nothing is inverted densely.
-
-        Args:
-            target_pos: ``(3,)`` world position of the site, m.
-            target_mat: ``(3, 3)`` world rotation of the site.
+        coupling of the arm with its fingers is exact, and solves the 6x6 task-space system by
+        Cholesky instead of inverting it. A target given here replaces :meth:`set_target`'s.
         """
+        if target_pos is not None:
+            self.set_target(target_pos, target_mat)
         m, d, g = self.model, self.data, self.gains
-        mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self.site_id)
-        mujoco.mj_solveM(m, d, self._minvjt, self._jac)  # rows: M^-1 J^T, transposed
-        J = self._jac[:, self.tree_dofs]  # (6, t)
-        MinvJt = self._minvjt[:, self.tree_dofs]  # (6, t) = (M^-1 J^T)^T restricted
-        Lam = np.linalg.inv(J @ MinvJt.T + self._reg)  # (6, 6) task-space inertia
+        jac, t = self._jac, self._tree
+        mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self.site_id)
+        mujoco.mj_solveM(m, d, self._minvjt, jac)  # rows of J M^-1
+        J = jac[:, t]  # (6, n_tree)
+        JMinv = self._minvjt[:, t]
+        np.matmul(J, JMinv.T, out=self._A)  # Lambda^-1
+        self._A += self._reg
+        mujoco.mju_cholFactor(self._A, 0.0)
 
-        e = np.empty(6)
-        e[:3] = target_pos - d.site_xpos[self.site_id]
-        n = np.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
+        e = self._e
+        np.subtract(self._target_pos, self._xpos, out=e[:3])
+        n = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
         if n > g.max_pos_error:
             e[:3] *= g.max_pos_error / n
-        e[3:] = _rotation_error(target_mat, d.site_xmat[self.site_id].reshape(3, 3))
-        n = np.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
+        # Orientation error as a rotation vector: q_cur * quat(r) = q_target, r in the site
+        # frame, rotated into the world frame.
+        R = self._xmat
+        mujoco.mju_mat2Quat(self._quat, R)
+        mujoco.mju_subQuat(self._r, self._target_quat, self._quat)
+        e[3:] = R.reshape(3, 3) @ self._r
+        n = np.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
         if n > g.max_rot_error:
             e[3:] *= g.max_rot_error / n
-        qd = d.qvel[self.tree_dofs]
-        v = J @ qd
+        v = J @ self._qvel_tree
         acc = self._kp * e - self._kd * v
-        # Null space posture torque, projected with the dynamically consistent N^T:
-        # N^T tau0 = tau0 - J^T Lam J M^-1 tau0.
-        tau0 = np.zeros(len(self.tree_dofs))
-        q = d.qpos[self.arm_qpos]
-        tau0[self._arm_in_tree] = self._kp_null * (self.null_qpos - q) - self._kd_null * d.qvel[self.arm_dofs]
-        tau = J.T @ (Lam @ (acc - MinvJt @ tau0)) + tau0
-        out = tau[self._arm_in_tree] + d.qfrc_bias[self.arm_dofs]
-        np.clip(out, -self.torque_limits, self.torque_limits, out=out)
+        # Null-space posture torque projected with the dynamically consistent N^T:
+        # N^T tau0 = tau0 - J^T Lambda J M^-1 tau0.
+        tau0 = self._tau0
+        q = self._qpos_arm if self._qpos_arm is not None else d.qpos[self.arm_qpos]
+        tau0[self._arm_in_tree] = self._kp_null * (self.null_qpos - q) - self._kd_null * d.qvel[self._arm_slice]
+        mujoco.mju_cholSolve(self._y, self._A, acc - JMinv @ tau0)
+        tau = J.T @ self._y + tau0
+        out = tau[self._arm_in_tree] + d.qfrc_bias[self._arm_slice]
+        np.minimum(out, self.torque_limits, out=out)
+        np.maximum(out, self._neg_limits, out=out)
         return out
 
 

@@ -208,17 +208,29 @@ class AssemblySim:
         m, d = self.model, self.data
         cfg = self.config
         self._apply_gripper()
+        self.osc.set_target(self.target_pos, self.target_mat)
         new = []
         warnings_before = self._warnings()
         for _ in range(cfg.substeps // cfg.osc_every):
-            d.ctrl[self.arm_act] = self.osc.torque(self.target_pos, self.target_mat)
+            d.ctrl[self.arm_act] = self.osc.torque()
             mujoco.mj_step(m, d, cfg.osc_every)
             new += self.threads.update(d)
         self._check_stable(warnings_before)
-        # Bring positions, contacts and sites in line with the integrated state, so that what
-        # is observed (and recorded) is exactly what get_state() would restore.
-        mujoco.mj_forward(m, d)
+        self._sync_observables()
         return new
+
+    def _sync_observables(self) -> None:
+        """Bring poses, velocities and contacts in line with the integrated state, so that what
+        is observed (and recorded) is exactly what :meth:`set_state` of the same state gives.
+
+        Only the position/velocity stages and collision detection: a full ``mj_forward`` here
+        would also re-solve the constraints and, measured, slow the following steps by half.
+        """
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_collision(m, d)
 
     _BAD = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
 
@@ -226,9 +238,9 @@ class AssemblySim:
         return sum(int(self.data.warning[w].number) for w in self._BAD)
 
     def _check_stable(self, warnings_before: int) -> None:
-        d = self.data
-        # MuJoCo resets the data when it meets a non-finite state; its warning counters say so.
-        if self._warnings() > warnings_before or not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel)):
+        # MuJoCo checks positions, velocities and accelerations every step and resets the data
+        # when they are non-finite or huge; its warning counters say that it happened.
+        if self._warnings() > warnings_before:
             self.unstable = True
             raise SimulationUnstable("physics diverged (non-finite or huge positions, velocities or accelerations)")
 
@@ -339,4 +351,5 @@ class AssemblySim:
         self.target_pos, self.target_mat = t[:3].copy(), t[3:12].reshape(3, 3).copy()
         self.grip_closed = bool(t[12] > 0.5)
         mujoco.mj_forward(self.model, self.data)
+        self._sync_observables()
         self.unstable = False

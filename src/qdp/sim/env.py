@@ -27,6 +27,7 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium import spaces
 
@@ -202,7 +203,7 @@ class AssemblyEnv(gym.Env):
                 f"action has shape {a.shape}, expected {self.action_space.shape} "
                 f"(action_mode={self.action_mode!r}, rotation={self.rotation!r}; see qdp.sim.env)"
             )
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a.sum()):
             raise ValueError(f"action contains NaN or infinite values: {a}")
         grip = bool(a[-1] > 0)
         if self.action_mode == "delta":
@@ -213,9 +214,10 @@ class AssemblyEnv(gym.Env):
         elif self.rotation == "quat":
             pos, R = a[:3], quat_to_mat(a[3:7])
         else:
-            pos, R = a[:3], mat_from_rot6d(a[3:9])
-        clipped_pos = np.clip(pos, WORKSPACE_LIMITS[:, 0], WORKSPACE_LIMITS[:, 1])
-        return clipped_pos, R, grip, bool(np.any(clipped_pos != pos))
+            pos, R = a[:3], _rot6d_to_mat(a[3:9])
+        lo, hi = WORKSPACE_LIMITS[:, 0], WORKSPACE_LIMITS[:, 1]
+        clipped = bool((pos < lo).any() or (pos > hi).any())
+        return (np.clip(pos, lo, hi) if clipped else pos.copy()), R, grip, clipped
 
     def step(self, action):
         pos, R, grip, clipped = self._parse_action(action)
@@ -237,23 +239,27 @@ class AssemblyEnv(gym.Env):
     # --------------------------------------------------------------- reading
     def _obs(self) -> dict:
         sim = self.sim
-        T = sim.ee_pose()
         d = sim.data
-        contacts = sim.contact_poses()
+        sites = sim.hole_sites
+        contact_quats = np.empty((len(sites), 4))
+        for k, sid in enumerate(sites):
+            mujoco.mju_mat2Quat(contact_quats[k], d.site_xmat[sid])
+        ee_quat = np.empty(4)
+        mujoco.mju_mat2Quat(ee_quat, d.site_xmat[sim.tcp_site])
         assembled = np.zeros(self.furniture.n_parts, dtype=np.int8)
         for i in self._assembled:
             assembled[i] = 1
         obs = {
             "robot": {
-                "ee_pos": T[:3, 3].copy(),
-                "ee_quat": mat_to_quat(T[:3, :3]),
+                "ee_pos": d.site_xpos[sim.tcp_site].copy(),
+                "ee_quat": ee_quat,
                 "ee_vel": sim.ee_velocity(),
                 "gripper_width": np.array([sim.gripper_width()]),
                 "joint_pos": d.qpos[sim.arm_qpos].copy(),
                 "joint_vel": d.qvel[sim.arm_dofs].copy(),
             },
             "parts": np.concatenate([d.xpos[sim.part_bodies], d.xquat[sim.part_bodies]], axis=1),
-            "contacts": np.array([np.concatenate([c[:3, 3], mat_to_quat(c[:3, :3])]) for c in contacts]),
+            "contacts": np.concatenate([d.site_xpos[sites], contact_quats], axis=1),
             "assembled": assembled,
             "engaged": sim.threads.engaged.copy(),
         }
@@ -303,6 +309,26 @@ class AssemblyEnv(gym.Env):
         if self._rig is not None:
             self._rig.close()
             self._rig = None
+
+
+def _rot6d_to_mat(r6: np.ndarray) -> np.ndarray:
+    """Single-vector fast path of :func:`qdp.assembly.transforms.mat_from_rot6d`."""
+    ax, ay, az, bx, by, bz = (float(v) for v in r6)
+    na = (ax * ax + ay * ay + az * az) ** 0.5
+    if na < 1e-6:
+        return mat_from_rot6d(r6)  # raises with the explanation
+    ax, ay, az = ax / na, ay / na, az / na
+    d = ax * bx + ay * by + az * bz
+    bx, by, bz = bx - d * ax, by - d * ay, bz - d * az
+    nb = (bx * bx + by * by + bz * bz) ** 0.5
+    if nb < 1e-6:
+        return mat_from_rot6d(r6)
+    bx, by, bz = bx / nb, by / nb, bz / nb
+    return np.array([
+        [ax, bx, ay * bz - az * by],
+        [ay, by, az * bx - ax * bz],
+        [az, bz, ax * by - ay * bx],
+    ])
 
 
 def rot6d_action(pos, R, grip: float) -> np.ndarray:

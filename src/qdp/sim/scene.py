@@ -258,13 +258,10 @@ def build_scene_xml(
     tendons, equalities = [], []
     k = th.pitch / (2 * np.pi)
     for c in spec.contacts:
-        tendons.append(
-            f'<fixed name="{c.name}_thread"><joint joint="{c.name}_slide" coef="1"/>'
-            f'<joint joint="{c.name}_turn" coef="{-k:.8g}"/></fixed>'
-        )
+        # hinge = slide / k, with the hinge as joint1 (the scale then enters the softness right)
         equalities.append(
-            f'<tendon name="{c.name}_thread" tendon1="{c.name}_thread" polycoef="0 0 0 0 0" '
-            f'solref="0.004 1" solimp="0.99 0.999 0.0001"/>'
+            f'<joint name="{c.name}_thread" joint1="{c.name}_turn" joint2="{c.name}_slide" '
+            f'polycoef="0 {1.0 / k:.8g} 0 0 0" solref="0.004 1" solimp="0.99 0.999 0.0001"/>'
         )
     for p in spec.parts:
         if p.name not in spec.attachable:

@@ -1,0 +1,138 @@
+"""Simulator speed on one core: control steps per second and overhead over raw ``mj_step``.
+
+Runs the hard-coded one_leg motion (grasp, insert, screw) ``--episodes`` times and times every
+``env.step`` by phase: *free motion* (reaching, before contact), *grasping* (closing,
+lifting, carrying and lowering a leg) and *screwing* (the re-grasp and turn cycles). For the
+same simulator states it then times the bare physics, ``substeps x mj_step``, and reports the
+ratio env-step time / (substeps x mj_step time). One more episode renders the front and wrist
+cameras (RGB, depth, segmentation at 240x320) to measure the cost of cameras.
+
+    python benchmarks/sim_speed.py --out results/sim_speed.json
+
+Threads are pinned to one (numpy, Mesa's llvmpipe) so the figures are per core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS"):
+    os.environ[_v] = "1"
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
+
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+import qdp  # noqa: E402
+from qdp.evaluation.video import write_json_atomic  # noqa: E402
+from qdp.scripted.hardcoded import HardcodedScrewMotion  # noqa: E402
+from qdp.sim.env import AssemblyEnv  # noqa: E402
+
+PHASES = {
+    "pregrasp": "free_motion", "descend": "free_motion",
+    "close": "grasping", "lift": "grasping", "carry": "grasping", "lower": "grasping", "settle": "grasping",
+    "regrasp": "screwing", "turn": "screwing", "release": "screwing", "unturn": "screwing",
+}
+
+
+def run_episode(env: AssemblyEnv, seed: int, record_states: bool):
+    obs, _ = env.reset(seed=seed, options={"tabletop_in_corner": True})
+    spec = env.furniture
+    motion = HardcodedScrewMotion(spec, spec.part_id("leg4"), spec.contact_id("hole3"))
+    rows = []
+    while True:
+        action = motion.act(obs)
+        state = env.get_state() if record_states else None
+        t = time.perf_counter()
+        obs, _, terminated, truncated, info = env.step(action)
+        dt = time.perf_counter() - t
+        rows.append((PHASES.get(motion.phase, "other"), dt, state))
+        if terminated or truncated or motion.finished:
+            return rows, bool(info["success"])
+
+
+def raw_physics_time(env: AssemblyEnv, states: list[np.ndarray], repeats: int = 3) -> list[float]:
+    """Median time of ``substeps`` bare ``mj_step`` calls from each recorded state."""
+    sim = env.sim
+    m, d = sim.model, sim.data
+    n = sim.config.substeps
+    out = []
+    for s in states:
+        best = []
+        for _ in range(repeats):
+            sim.set_state(s)
+            t = time.perf_counter()
+            for _ in range(n):
+                mujoco.mj_step(m, d)
+            best.append(time.perf_counter() - t)
+        out.append(float(np.median(best)))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--out", default="results/sim_speed.json")
+    args = ap.parse_args()
+
+    env = AssemblyEnv(furniture="one_leg", randomness="low")
+    per_phase: dict[str, dict[str, list[float]]] = {}
+    successes = []
+    for ep in range(args.episodes):
+        rows, ok = run_episode(env, seed=ep, record_states=True)
+        successes.append(ok)
+        raw = raw_physics_time(env, [r[2] for r in rows])
+        for (phase, dt, _), r in zip(rows, raw):
+            p = per_phase.setdefault(phase, {"env": [], "raw": []})
+            p["env"].append(dt)
+            p["raw"].append(r)
+    env.close()
+
+    cam_env = AssemblyEnv(furniture="one_leg", randomness="low", cameras=("front", "wrist"), image_size=(240, 320))
+    cam_rows, _ = run_episode(cam_env, seed=0, record_states=False)
+    cam_env.close()
+    cam_by_phase: dict[str, list[float]] = {}
+    for phase, dt, _ in cam_rows:
+        cam_by_phase.setdefault(phase, []).append(dt)
+
+    substeps = env.sim.config.substeps
+    result = {
+        "benchmark": "sim_speed",
+        "command": "python benchmarks/sim_speed.py --out results/sim_speed.json",
+        "qdp_version": qdp.__version__,
+        "mujoco_version": mujoco.__version__,
+        "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "threads_used": 1},
+        "task": "one_leg, hard-coded grasp-insert-screw motion, low randomness",
+        "episodes": args.episodes,
+        "episodes_assembled": int(sum(successes)),
+        "control_hz": env.sim.config.control_hz,
+        "physics_timestep_s": env.sim.config.timestep,
+        "substeps_per_control_step": substeps,
+        "osc_every_physics_steps": env.sim.config.osc_every,
+        "phases": {},
+    }
+    for phase in ("free_motion", "grasping", "screwing"):
+        p = per_phase[phase]
+        env_med = float(np.median(p["env"]))
+        raw_med = float(np.median(p["raw"]))
+        cam_med = float(np.median(cam_by_phase[phase]))
+        result["phases"][phase] = {
+            "control_steps": len(p["env"]),
+            "env_step_ms_median": round(env_med * 1e3, 3),
+            "mj_step_us_median": round(raw_med / substeps * 1e6, 2),
+            "ratio_env_step_over_substeps_x_mj_step": round(float(np.median(np.array(p["env"]) / np.array(p["raw"]))), 3),
+            "control_steps_per_s_no_cameras": round(1.0 / env_med, 1),
+            "control_steps_per_s_front_wrist_cameras_240x320": round(1.0 / cam_med, 1),
+        }
+    write_json_atomic(args.out, result)
+    import json
+
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
