@@ -67,3 +67,79 @@ def test_demo_command_reports_bad_options_clearly(tmp_path):
     )
     assert proc.returncode == 2
     assert "hole9" in proc.stderr and "Traceback" not in proc.stderr
+
+
+class _BlowsUpAtStep2:
+    """Test wrapper: kicks a leg absurdly hard on the second step (a diverging simulation)."""
+
+    def __init__(self):
+        from qdp.sim.env import AssemblyEnv
+
+        self.env = AssemblyEnv(furniture="one_leg")
+        self.n = 0
+
+    def __call__(self):
+        import gymnasium as gym
+
+        outer = self
+
+        class W(gym.Wrapper):
+            def step(self, action):
+                outer.n += 1
+                if outer.n == 2:
+                    self.env.unwrapped.push_part("leg2", linear_velocity=(1e12, 0.0, 0.0))
+                return self.env.step(action)
+
+        return W(self.env)
+
+
+def _stable_env():
+    from qdp.sim.env import AssemblyEnv
+
+    return AssemblyEnv(furniture="one_leg")
+
+
+def test_a_diverging_worker_ends_its_episode_without_disturbing_the_others():
+    import gymnasium as gym
+
+    envs = gym.vector.AsyncVectorEnv(
+        [_stable_env, _BlowsUpAtStep2()], context="fork",
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    try:
+        envs.reset(seed=[0, 1])
+        a = np.stack([rot6d_action([0.45, 0.0, 0.25], R_DOWN, -1)] * 2)
+        flags = []
+        for _ in range(4):
+            obs, r, term, trunc, info = envs.step(a)
+            # An ended episode is reset in the same step; its last info is in final_info.
+            final = info.get("final_info", {}).get("sim_unstable", [False, False])
+            flags.append((bool(info["sim_unstable"][0]), bool(final[1]), bool(term[1])))
+        assert flags[1] == (False, True, True)  # worker 1 diverged and ended its episode
+        assert not any(f[0] for f in flags)  # worker 0 never noticed
+        assert all(np.all(np.isfinite(obs["parts"][k])) for k in range(2))
+    finally:
+        envs.close()
+
+
+def test_the_hardcoded_grasp_satisfies_the_grasped_predicate():
+    from qdp.assembly.predicates import grasped, inserted
+    from qdp.scripted.hardcoded import HardcodedScrewMotion
+    from qdp.sim.env import AssemblyEnv
+
+    env = AssemblyEnv(furniture="one_leg", randomness="low")
+    obs, _ = env.reset(seed=0, options={"tabletop_in_corner": True})
+    spec = env.furniture
+    leg, hole = spec.part_id("leg4"), spec.contact_id("hole3")
+    motion = HardcodedScrewMotion(spec, leg, hole)
+    seen = {"grasped_while_lifting": False, "inserted": False}
+    for _ in range(120):
+        obs, *_ = env.step(motion.act(obs))
+        st = env.scene_state()
+        if motion.phase == "carry" and grasped(spec, st, leg):
+            seen["grasped_while_lifting"] = True
+        if inserted(st, leg, hole):
+            seen["inserted"] = True
+            break
+    assert seen == {"grasped_while_lifting": True, "inserted": True}
+    assert not grasped(spec, env.scene_state(), spec.part_id("leg1"))
