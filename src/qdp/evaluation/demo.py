@@ -19,8 +19,8 @@ def caption(frame: np.ndarray, text: str) -> np.ndarray:
     from PIL import Image, ImageDraw
 
     H, W, _ = frame.shape
-    bar = Image.new("RGB", (W, 22), (0, 0, 0))
-    ImageDraw.Draw(bar).text((6, 5), text, fill=(255, 255, 255))
+    bar = Image.new("RGB", (W, 24), (0, 0, 0))
+    ImageDraw.Draw(bar).text((6, 6), text, fill=(255, 255, 255))
     return np.concatenate([np.asarray(bar), frame], axis=0)
 
 
