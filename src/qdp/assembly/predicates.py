@@ -38,6 +38,22 @@ class SceneState:
     table_height: float = 0.0
 
 
+def scene_state_from_obs(obs: dict) -> SceneState:
+    """The predicates' view of an environment observation (its privileged entries)."""
+    from qdp.assembly.transforms import make_pose
+
+    parts = np.asarray(obs["parts"])
+    target = np.asarray(obs["stabilize_target"])
+    return SceneState(
+        part_poses=np.array([make_pose(p[:3], p[3:7]) for p in parts]),
+        ee_pose=make_pose(obs["robot"]["ee_pos"], obs["robot"]["ee_quat"]),
+        gripper_width=float(np.asarray(obs["robot"]["gripper_width"]).ravel()[0]),
+        finger_contact=np.asarray(obs["finger_contact"]).astype(bool),
+        engaged=np.asarray(obs["engaged"]),
+        stabilize_target=make_pose(target[:3], target[3:7]),
+    )
+
+
 @dataclass(frozen=True)
 class SkillTolerances:
     """Thresholds of the skill predicates (metres, radians).
@@ -50,6 +66,8 @@ class SkillTolerances:
         grasp_axial: largest distance of the tool centre from the leg's grasp point along
             the leg's axis (the "small controlled area").
         grasp_radial: largest distance of the tool centre from the leg's axis.
+        grasp_point: the leg-frame point (m) the tool centre should be at when grasping:
+            15 mm above the leg's frame origin, the middle of its body.
     """
 
     stabilize_pos: float = 0.010

@@ -18,6 +18,8 @@ Observations: a dict with ``robot`` (``ee_pos (3,)`` m, ``ee_quat (4,)`` wxyz, `
 m/s and rad/s, ``gripper_width (1,)`` m, ``joint_pos (7,)`` rad, ``joint_vel (7,)`` rad/s),
 ``parts (P, 7)`` privileged part poses (pos, wxyz quat), ``contacts (C, 7)`` hole poses,
 ``assembled (P,)`` int8 flags, ``engaged (C,)`` id of the part engaged in each hole or -1,
+``finger_contact (P, 2)`` whether the left/right finger touches each part, the
+``stabilize_target (7,)`` pose of the tabletop pushed into the fixture corner,
 and, when cameras are requested, ``images[cam]`` with ``rgb``, ``depth`` and ``segmentation``.
 Camera calibration is available from :meth:`AssemblyEnv.camera_calibration`.
 """
@@ -107,6 +109,8 @@ class AssemblyEnv(gym.Env):
         self._steps = 0
         self._assembled: dict[int, int] = {}
         self._targets = {self.furniture.part_id(n) for n in self.furniture.targets}
+        T = self.sim.stabilize_target
+        self._stabilize_target = np.concatenate([T[:3, 3], mat_to_quat(T[:3, :3])])
 
         nP, nC = self.furniture.n_parts, self.furniture.n_contacts
         adim = 8 if (action_mode == "delta" or rotation == "quat") else 10
@@ -121,6 +125,8 @@ class AssemblyEnv(gym.Env):
             "contacts": f(nC, 7),
             "assembled": spaces.Box(0, 1, shape=(nP,), dtype=np.int8),
             "engaged": spaces.Box(-1, nP - 1, shape=(nC,), dtype=np.int64),
+            "finger_contact": spaces.Box(0, 1, shape=(nP, 2), dtype=np.int8),
+            "stabilize_target": f(7),
         }
         if cameras:
             H, W = self.image_size
@@ -262,6 +268,8 @@ class AssemblyEnv(gym.Env):
             "contacts": np.concatenate([d.site_xpos[sites], contact_quats], axis=1),
             "assembled": assembled,
             "engaged": sim.threads.engaged.copy(),
+            "finger_contact": sim.finger_contacts().astype(np.int8),
+            "stabilize_target": self._stabilize_target,
         }
         if self.camera_names:
             obs["images"] = {}

@@ -1,0 +1,97 @@
+"""The scripted expert as a :class:`~qdp.policies.base.Policy`, the assembly-order generator
+and the task's query sequence."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qdp.assembly import predicates as P
+from qdp.assembly.furniture import FurnitureSpec
+from qdp.assembly.skills import NO_CONTACT, Query, Skill
+from qdp.expert.fsm import ExpertConfig, Grasp, Insert, Screw, SkillMachine, Stabilize
+
+MACHINES: dict[Skill, type[SkillMachine]] = {
+    Skill.STABILIZE: Stabilize, Skill.GRASP: Grasp, Skill.INSERT: Insert, Skill.SCREW: Screw,
+}
+
+
+def random_assembly_order(spec: FurnitureSpec, rng: np.random.Generator,
+                          assembled: dict[int, int] | None = None) -> list[tuple[int, int]]:
+    """A random executable order: ``[(leg id, hole id), ...]`` for the task's target legs.
+
+    Any leg fits any hole; legs and holes already used in ``assembled`` are excluded.
+    """
+    assembled = assembled or {}
+    legs = [spec.part_id(n) for n in spec.targets if spec.part_id(n) not in assembled]
+    holes = [j for j in range(spec.n_contacts) if j not in assembled.values()]
+    if len(holes) < len(legs):
+        raise ValueError(f"{len(legs)} legs to assemble but only {len(holes)} free holes")
+    legs = list(rng.permutation(legs))
+    holes = list(rng.permutation(holes))[: len(legs)]
+    return [(int(i), int(j)) for i, j in zip(legs, holes)]
+
+
+def task_queries(spec: FurnitureSpec, order: list[tuple[int, int]], stabilize: bool = True) -> list[Query]:
+    """The query sequence of a task: stabilize, then grasp / insert / screw per leg."""
+    base = spec.part_id(spec.base)
+    out = [Query(Skill.STABILIZE, base, NO_CONTACT)] if stabilize else []
+    for leg, hole in order:
+        out += [Query(Skill.GRASP, leg, NO_CONTACT), Query(Skill.INSERT, leg, hole), Query(Skill.SCREW, leg, hole)]
+    return out
+
+
+def skill_succeeded(spec: FurnitureSpec, obs: dict, query: Query) -> bool:
+    """The shared success predicate of a query's skill, judged on the observation."""
+    st = P.scene_state_from_obs(obs)
+    if query.skill == Skill.STABILIZE:
+        return P.stabilized(spec, st)
+    if query.skill == Skill.GRASP:
+        return P.grasped(spec, st, query.part)
+    if query.skill == Skill.INSERT:
+        return P.inserted(st, query.part, query.contact)
+    return P.screwed(spec, st, query.part, query.contact)
+
+
+class ExpertPolicy:
+    """The finite-state-machine expert behind the policy interface.
+
+    Args:
+        spec: the furniture.
+        config: expert tuning.
+        seed: seeds the expert's own noise (independent of the environment's).
+        noise: apply FurnitureBench's goal and insertion noise (off for a clean baseline).
+    """
+
+    def __init__(self, spec: FurnitureSpec, config: ExpertConfig = ExpertConfig(), seed: int = 0, noise: bool = True):
+        self.spec, self.config = spec, config
+        self.seed, self.noise = seed, noise
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.seed = seed
+        self.rng = np.random.default_rng(self.seed)
+        self._insert_noise = bool(self.noise and self.rng.random() < self.config.insert_noise_prob)
+        self._query: Query | None = None
+        self.machine: SkillMachine | None = None
+
+    def _machine_for(self, query: Query) -> SkillMachine:
+        cfg = self.config
+        if not self.noise:
+            cfg = ExpertConfig(**{**cfg.__dict__, "target_noise_pos": 0.0, "target_noise_rot": 0.0})
+        cls = MACHINES[Skill(query.skill)]
+        return cls(self.spec, query.part, query.contact, cfg, self.rng,
+                   action_noise=self._insert_noise and query.skill == Skill.INSERT)
+
+    def act(self, obs: dict, query: Query) -> np.ndarray:
+        if query != self._query or self.machine is None:
+            self._query = query
+            self.machine = self._machine_for(query)
+        return self.machine.step(obs)
+
+    def done(self, obs: dict, query: Query) -> bool:
+        return self.machine is not None and query == self._query and self.machine.finished
+
+    @property
+    def phase(self) -> str:
+        return "" if self.machine is None or self.machine.phase is None else self.machine.phase.name.lower()
