@@ -39,8 +39,8 @@ class EpisodeResult:
         return asdict(self)
 
 
-StepHook = Callable[[dict, np.ndarray, Query, bool, dict], None]
-"""``hook(obs_before, action, query, first_step_of_query, info_after)``."""
+StepHook = Callable[[dict, np.ndarray, Query, bool], None]
+"""``hook(obs, action, query, first_step_of_query)``, called just before ``env.step(action)``."""
 
 
 def run_task(env, policy, queries: list[Query], *, seed: int, order: list[tuple[int, int]],
@@ -64,10 +64,9 @@ def run_task(env, policy, queries: list[Query], *, seed: int, order: list[tuple[
                 done = True
                 break
             action = policy.act(obs, q)
-            before = obs
-            obs, _, terminated, truncated, info = env.step(action)
             if on_step is not None:
-                on_step(before, action, q, first, info)
+                on_step(obs, action, q, first)
+            obs, _, terminated, truncated, info = env.step(action)
             first = False
             steps += 1
             if info["sim_unstable"]:

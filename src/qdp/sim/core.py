@@ -183,6 +183,23 @@ class AssemblySim:
         table[contact, 4:] = mat_to_quat(rel[:3, :3])
         self.threads.load_array(d, table.ravel())
 
+    def move_part(self, i: int, T_new: np.ndarray) -> None:
+        """Teleport part ``i`` to the world pose ``T_new`` (velocities kept); legs engaged in
+        it are carried along rigidly so their threads stay consistent."""
+        T_old = _body_pose(self.data, self.part_bodies[i])
+        delta = T_new @ np.linalg.inv(T_old)
+        a = self.part_qpos[i]
+        self.data.qpos[a:a + 3] = T_new[:3, 3]
+        self.data.qpos[a + 3:a + 7] = mat_to_quat(T_new[:3, :3])
+        if i == self.spec.part_id(self.spec.base):
+            for leg in self.threads.engaged:
+                if leg >= 0:
+                    Tl = delta @ _body_pose(self.data, self.part_bodies[leg])
+                    b = self.part_qpos[leg]
+                    self.data.qpos[b:b + 3] = Tl[:3, 3]
+                    self.data.qpos[b + 3:b + 7] = mat_to_quat(Tl[:3, :3])
+        mujoco.mj_kinematics(self.model, self.data)
+
     def _set_part_pose(self, i: int, T: np.ndarray) -> None:
         a = self.part_qpos[i]
         self.data.qpos[a:a + 3] = T[:3, 3]

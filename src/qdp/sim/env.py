@@ -313,6 +313,28 @@ class AssemblyEnv(gym.Env):
         R = d.xmat[self.sim.part_bodies[i]].reshape(3, 3)
         d.qvel[a + 3:a + 6] += R.T @ np.asarray(angular_velocity, dtype=np.float64)  # body frame
 
+    def jitter_parts(self, rng: np.random.Generator, pos: float, yaw: float) -> None:
+        """Per-step jitter of asset states (the paper's data augmentation): every part that is
+        neither touched by a finger nor screwed into the tabletop is moved by a uniform
+        ``+-pos`` (m) in x and y and turned by ``+-yaw`` (rad) about the vertical; legs engaged
+        in the tabletop move with it."""
+        from qdp.assembly.transforms import make_pose, rot_z
+
+        sim = self.sim
+        touched = sim.finger_contacts().any(axis=1)
+        engaged = set(int(i) for i in sim.threads.engaged if i >= 0)
+        poses = sim.part_poses()
+        base = self.furniture.part_id(self.furniture.base)
+        for i in range(self.furniture.n_parts):
+            if touched[i] or i in engaged:
+                continue
+            if i == base and any(touched[j] for j in engaged):
+                continue  # a leg held in the fingers is screwed into it
+            d = rng.uniform(-1.0, 1.0, 3) * np.array([pos, pos, yaw])
+            T = poses[i]
+            T_new = make_pose(T[:3, 3] + [d[0], d[1], 0.0], rot_z(d[2]) @ T[:3, :3])
+            sim.move_part(i, T_new)
+
     def close(self):
         if self._rig is not None:
             self._rig.close()

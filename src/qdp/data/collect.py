@@ -1,0 +1,192 @@
+"""Collecting scripted demonstrations into a store, in parallel, resumably.
+
+Episode ``k`` of a collection uses seed ``seed + k`` for the layout, the assembly order, the
+expert's noise and the jitter, so an episode is a pure function of its seed. The main process
+is the only writer; workers return whole episodes. Killing the collection loses at most the
+episodes in flight; running the same command again skips every seed already attempted
+(kept or rejected) and continues to the target number of kept episodes.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from qdp.data.store import DemoStore, DemoWriter
+
+
+@dataclass(frozen=True)
+class JitterConfig:
+    """Per-step jitter of asset states during collection (uniform half-ranges)."""
+
+    pos: float = 0.001  # m
+    yaw: float = float(np.deg2rad(0.5))  # rad
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    furniture: str = "square_table"
+    randomness: str = "med"
+    episodes: int = 300
+    seed: int = 0
+    workers: int = 2
+    keep_failed: bool = False
+    jitter: JitterConfig = JitterConfig()
+    robot: str = "panda"
+
+
+_ENV_CACHE: dict = {}
+
+
+def _env(furniture: str, randomness: str, robot: str):
+    from qdp.sim.env import AssemblyEnv
+
+    key = (furniture, randomness, robot)
+    if _ENV_CACHE.get("key") != key:
+        _ENV_CACHE.clear()
+        _ENV_CACHE.update(key=key, env=AssemblyEnv(furniture=furniture, randomness=randomness, robot=robot))
+    return _ENV_CACHE["env"]
+
+
+def record_episode(cfg: CollectConfig, seed: int) -> tuple[dict[str, np.ndarray], dict]:
+    """Run the expert on one seeded episode and return (per-step arrays, episode info)."""
+    from qdp.assembly.transforms import mat_from_rot6d, mat_to_quat, quat_to_mat
+    from qdp.evaluation.rollout import run_task
+    from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
+
+    env = _env(cfg.furniture, cfg.randomness, cfg.robot)
+    spec = env.furniture
+    obs, _ = env.reset(seed=seed)
+    order = random_assembly_order(spec, np.random.default_rng(seed))
+    policy = ExpertPolicy(spec, seed=seed)
+    jitter_rng = np.random.default_rng([seed, 1])
+    rows: dict[str, list] = {k: [] for k in (
+        "ee_pos", "ee_quat", "ee_vel", "gripper_width", "joint_pos", "joint_vel", "action",
+        "action_delta", "sim_state", "part_poses", "contact_poses", "finger_contact", "engaged",
+        "query", "transition")}
+
+    def on_step(o: dict, action: np.ndarray, query, first: bool) -> None:
+        r = o["robot"]
+        for k in ("ee_pos", "ee_quat", "ee_vel", "gripper_width", "joint_pos", "joint_vel"):
+            rows[k].append(r[k])
+        rows["action"].append(action)
+        R_t = mat_from_rot6d(action[3:9])
+        dq = mat_to_quat(R_t @ quat_to_mat(r["ee_quat"]).T)  # world-frame rotation, wxyz
+        rows["action_delta"].append(np.concatenate([action[:3] - r["ee_pos"], dq[[1, 2, 3, 0]], action[9:10]]))
+        rows["sim_state"].append(env.get_state())
+        rows["part_poses"].append(o["parts"])
+        rows["contact_poses"].append(o["contacts"])
+        rows["finger_contact"].append(o["finger_contact"].astype(bool))
+        rows["engaged"].append(o["engaged"])
+        rows["query"].append(query.as_array())
+        rows["transition"].append(bool(first))
+        if cfg.jitter.enabled:
+            env.jitter_parts(jitter_rng, cfg.jitter.pos, cfg.jitter.yaw)
+
+    result, _ = run_task(env, policy, task_queries(spec, order), seed=seed, order=order, obs=obs, on_step=on_step)
+    steps = {k: np.asarray(v) for k, v in rows.items()}
+    info = {"seed": seed, "order": order, "success": result.success, "randomness": cfg.randomness,
+            "outcomes": [asdict(o) for o in result.outcomes], "steps": result.steps}
+    return steps, info
+
+
+def _worker(args):
+    cfg, seed = args
+    return record_episode(cfg, seed)
+
+
+def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
+    """Collect until the store at ``out`` holds ``cfg.episodes`` kept episodes.
+
+    Returns a summary: episodes kept and attempted in this run, wall time, steps per second.
+    """
+    from qdp.sim.env import AssemblyEnv
+
+    probe = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness, robot=cfg.robot)
+    spec = probe.furniture
+    header = {
+        "furniture": cfg.furniture, "robot": cfg.robot, "randomness": cfg.randomness,
+        "jitter": asdict(cfg.jitter), "collection": {"seed": cfg.seed, "keep_failed": cfg.keep_failed},
+        "parts": [p.name for p in spec.parts], "contacts": [c.name for c in spec.contacts],
+        "control_hz": probe.sim.config.control_hz,
+    }
+    writer = DemoWriter(out, header, spec.n_parts, spec.n_contacts, probe.sim.state_size)
+    probe.close()
+    existing = DemoStore(out)
+    done_seeds = writer.attempted_seeds() | set(int(s) for s in existing.episode_array("seed"))
+    kept0 = writer.n_episodes
+
+    def seeds():
+        k = 0
+        while True:
+            s = cfg.seed + k
+            k += 1
+            if s not in done_seeds:
+                yield s
+
+    gen = seeds()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.episodes, initial=kept0, unit="ep", desc=f"collect {cfg.furniture}")
+    t0 = time.perf_counter()
+    attempted = kept = steps_total = successes = 0
+    workers = max(1, cfg.workers)
+    if workers == 1:
+        while writer.n_episodes < cfg.episodes:
+            steps, info = record_episode(cfg, next(gen))
+            attempted, kept, steps_total, successes = _commit(writer, cfg, steps, info, bar, t0,
+                                                              attempted, kept, steps_total, successes)
+    else:
+        ctx = get_context("forkserver")
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            inflight = set()
+            while writer.n_episodes < cfg.episodes or inflight:
+                while writer.n_episodes + len(inflight) < cfg.episodes + (workers - 1) and len(inflight) < 2 * workers \
+                        and writer.n_episodes < cfg.episodes:
+                    inflight.add(pool.submit(_worker, (cfg, next(gen))))
+                finished, inflight = wait(inflight, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    steps, info = f.result()
+                    if writer.n_episodes >= cfg.episodes:
+                        continue  # target reached by episodes that finished first
+                    attempted, kept, steps_total, successes = _commit(writer, cfg, steps, info, bar, t0,
+                                                                      attempted, kept, steps_total, successes)
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t0
+    return {
+        "store": str(out), "episodes_in_store": writer.n_episodes, "kept_this_run": kept,
+        "attempted_this_run": attempted, "success_rate_this_run": (successes / attempted) if attempted else None,
+        "steps_this_run": steps_total, "wall_time_s": round(wall, 1),
+        "steps_per_s_per_worker": round(steps_total / wall / workers, 1) if wall > 0 else None,
+        "workers": workers, "store_bytes": _du(Path(out)),
+    }
+
+
+def _commit(writer, cfg, steps, info, bar, t0, attempted, kept, steps_total, successes):
+    keep = bool(info["success"]) or cfg.keep_failed
+    writer.append(steps, info, keep=keep)
+    attempted += 1
+    successes += int(bool(info["success"]))
+    steps_total += int(len(steps["action"]))
+    if keep:
+        kept += 1
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        dt = time.perf_counter() - t0
+        bar.set_postfix(ep_per_s=f"{attempted / dt:.2f}", success=f"{successes}/{attempted}")
+    return attempted, kept, steps_total, successes
+
+
+def _du(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
