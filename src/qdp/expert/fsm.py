@@ -217,6 +217,9 @@ class Stabilize(SkillMachine):
 
     # (push direction, bias towards the other wall): forwards, then sideways into the corner.
     PUSHES = ((np.array([1.0, 0.0]), np.array([0.0, 0.0])), (np.array([0.0, 1.0]), np.array([0.25, 0.0])))
+    # Used instead of a forward push whose fingers would land on a leg, or that stalled: press
+    # the face looking away from the side wall and drag the tabletop forwards by friction.
+    DRAG = (np.array([0.0, 1.0]), np.array([1.0, 0.0]))
     FINGERS_HALF_ALONG = 0.03  # m, half-extent of the closed fingers along the push
     FINGERS_HALF_ACROSS = 0.035
 
@@ -225,7 +228,7 @@ class Stabilize(SkillMachine):
         self.push_index = 0
         self.rounds = 0
         self.clearance = 0.0
-        self._swapped = False
+        self._drag = False
 
     def _top(self, obs):
         T = _pose(obs["parts"][self.part])
@@ -241,7 +244,7 @@ class Stabilize(SkillMachine):
         legs is taken. The goal puts the fingers' front 5 mm past where the tabletop's face
         will be once it sits against the wall.
         """
-        d2, bias = self.PUSHES[self.push_index]
+        d2, bias = self.DRAG if self._drag else self.PUSHES[self.push_index]
         T = self._top(obs)
         H = self.spec.parts[self.part].half_extents[0]
         direction = np.array([d2[0] + bias[0], d2[1] + bias[1], 0.0])
@@ -250,7 +253,15 @@ class Stabilize(SkillMachine):
         corners = np.array([T[:3, 3] + H * (sx * T[:3, 0] + sz * T[:3, 2]) for sx in (-1, 1) for sz in (-1, 1)])
         c = T[:3, 3].copy()
         chosen, best = None, -np.inf
-        for off in (0.0, 0.02, -0.02, 0.04, -0.04, 0.06, -0.06):
+        offsets = (0.0, 0.02, -0.02, 0.04, -0.04, 0.06, -0.06)
+        psi = float(wrap_angle(yaw_of(T[:3, :3]), np.pi / 2))
+        if abs(psi) > np.deg2rad(1.5):
+            # A tabletop jammed askew between the walls turns flush only under a torque: push
+            # off-centre, on the side that turns it back. With the lane offset along
+            # perp = z x direction, a push gives tau_z = -offset * F, clockwise for offset > 0.
+            sgn = np.sign(psi)
+            offsets = (0.06 * sgn, 0.045 * sgn, 0.03 * sgn) + offsets
+        for off in offsets:
             lane = c + perp * off
             entry = _entry_point(corners[:, :2], lane[:2], direction[:2])
             if entry is None:
@@ -263,8 +274,16 @@ class Stabilize(SkillMachine):
             if clearance > best:
                 chosen, best = start, clearance
         tgt = obs["stabilize_target"][:3]
-        along_goal = float((tgt[:2] - chosen[:2]) @ d2) - H - self.FINGER_FRONT + 0.005
-        goal = chosen + direction * max(along_goal / max(direction[:2] @ d2, 1e-6), 0.0)
+        if self._drag:
+            # Press 15 mm into the face (the wall holds it) and move forwards as far as the
+            # tabletop still has to go, +1 cm.
+            along = max(float((tgt[:2] - chosen[:2]) @ d2) - H - self.FINGER_FRONT + 0.015, 0.0)
+            fwd = max(float((tgt[:2] - T[:2, 3]) @ bias) + 0.01, 0.0)
+            goal = chosen + np.array([d2[0], d2[1], 0.0]) * along + np.array([bias[0], bias[1], 0.0]) * fwd
+            direction = (goal - chosen) / max(np.linalg.norm(goal - chosen), 1e-9)
+        else:
+            along_goal = float((tgt[:2] - chosen[:2]) @ d2) - H - self.FINGER_FRONT + 0.005
+            goal = chosen + direction * max(along_goal / max(direction[:2] @ d2, 1e-6), 0.0)
         yaw = float(np.arctan2(direction[1], direction[0])) + np.pi / 2  # closing axis along the push
         self.clearance = best
         return chosen, direction, yaw, goal
@@ -291,7 +310,7 @@ class Stabilize(SkillMachine):
             self._enter(Ph.RISE, [ee[0], ee[1], max(ee[2], self.cfg.safe_z)], R_DOWN, 1.0, noisy=True)
             return
         if self.phase == Ph.RISE and self._phase_over(obs):
-            if P.stabilized(self.spec, st) and self._flush(obs):
+            if P.stabilized(self.spec, st):
                 self._enter(Ph.DONE, ee, self.goal.R, 1.0)
                 self.finished = True
                 return
@@ -310,20 +329,17 @@ class Stabilize(SkillMachine):
             stalled = self.k >= 15 and np.linalg.norm(ee[:2] - self._stall_ref[:2]) < 0.01
             if self.k % 15 == 0:
                 self._stall_ref = ee.copy()
-            if stalled and not self._swapped:
-                self.PUSHES = self.PUSHES[::-1]
-                self._swapped = True
             if self._push_done(obs) or self._timed_out() or stalled:
                 self._enter(Ph.CLEAR, ee - self._dir * 0.01 + [0, 0, self.cfg.safe_z - ee[2]], self._R, 1.0, timeout=15)
         elif self.phase == Ph.CLEAR and self._phase_over(obs):
+            if P.stabilized(self.spec, st):
+                self._enter(Ph.DONE, ee, self.goal.R, 1.0)
+                self.finished = True
+                return
             self.push_index += 1
             if self.push_index >= len(self.PUSHES):
                 self.push_index = 0
                 self.rounds += 1
-                if P.stabilized(self.spec, st) and self._flush(obs):
-                    self._enter(Ph.DONE, ee, self.goal.R, 1.0)
-                    self.finished = True
-                    return
                 if self.rounds > self.cfg.max_retries:
                     self.failed = self.finished = True
                     self._enter(Ph.DONE, ee, self.goal.R, 1.0)
@@ -331,28 +347,23 @@ class Stabilize(SkillMachine):
             self._plan_next(obs)
 
     def _plan_next(self, obs) -> None:
+        self._drag = False
         start, self._dir, yaw, self._push_goal = self._push_plan(obs)
-        if self.clearance < 0.0 and self.push_index == 0 and not self._swapped:
-            # No clear lane forwards: push sideways first this round.
-            self.PUSHES = self.PUSHES[::-1]
-            self._swapped = True
+        if self.clearance < 0.0 and self.push_index == 0:
+            # No lane where the fingers come down clear of the legs: drag instead.
+            self._drag = True
             start, self._dir, yaw, self._push_goal = self._push_plan(obs)
         self._R = rot_z(yaw) @ R_DOWN
         self._start = start
         self._enter(self.Phase.ABOVE, start + [0, 0, self.cfg.safe_z - start[2]], self._R, 1.0, timeout=40)
-
-    def _flush(self, obs) -> bool:
-        """Tabletop within 5 mm and 2 degrees of the corner (tighter than the predicate)."""
-        T = self._top(obs)
-        tgt = obs["stabilize_target"]
-        yaw_ok = abs(float(wrap_angle(yaw_of(T[:3, :3]), np.pi / 2))) < np.deg2rad(2.0)
-        return bool(np.linalg.norm(T[:2, 3] - tgt[:2]) < 0.005 and yaw_ok)
 
     def _push_done(self, obs) -> bool:
         T = self._top(obs)
         tgt = obs["stabilize_target"]
         yaw_ok = abs(float(wrap_angle(yaw_of(T[:3, :3]), np.pi / 2))) < np.deg2rad(2.0)
         d2 = self.PUSHES[self.push_index][0]
+        if self._drag:
+            return yaw_ok and np.linalg.norm(T[:2, 3] - tgt[:2]) < 0.004
         if self.push_index == 0:  # first push of a round: against its wall
             return yaw_ok and float(T[:2, 3] @ d2) >= float(tgt[:2] @ d2) - 0.002
         return yaw_ok and np.linalg.norm(T[:2, 3] - tgt[:2]) < 0.002

@@ -34,14 +34,15 @@ LEVELS = {
 }
 
 # Default (x, y, yaw) of the square table's parts in the world frame: tabletop in the middle
-# of the workspace, the four legs standing in a row on the robot's side.
+# of the workspace, the four legs standing in a row along its -y side, so that pushing the
+# tabletop into the fixture corner (+x, +y) moves it away from them.
 DEFAULT_LAYOUT = np.array(
     [
-        [0.565, -0.03, 0.0],
-        [0.395, -0.165, 0.0],
-        [0.395, -0.075, 0.0],
-        [0.395, 0.075, 0.0],
-        [0.395, 0.165, 0.0],
+        [0.545, 0.02, 0.0],
+        [0.39, -0.17, 0.0],
+        [0.46, -0.17, 0.0],
+        [0.53, -0.17, 0.0],
+        [0.60, -0.17, 0.0],
     ]
 )
 
