@@ -42,6 +42,30 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_collect(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from qdp.data.collect import CollectConfig, JitterConfig, collect
+
+    cfg = CollectConfig(
+        furniture=args.furniture, randomness=args.randomness, episodes=args.episodes, seed=args.seed,
+        workers=args.workers, keep_failed=args.keep_failed,
+        jitter=JitterConfig(pos=args.jitter_pos, yaw=float(np.deg2rad(args.jitter_yaw_deg)), enabled=not args.no_jitter),
+    )
+    summary = collect(cfg, args.out, progress=not args.quiet)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from qdp.data.replay import replay_episode
+
+    report = replay_episode(args.store, args.episode, camera=args.camera, out=args.out,
+                            size=tuple(int(v) for v in args.size.lower().split("x"))[::-1])
+    print(json.dumps(report, indent=2))
+    return 0 if report["states_reproduce_poses"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qdp", description="Query-Centric Diffusion Policy for furniture assembly")
     sub = p.add_subparsers(dest="command", required=True)
@@ -54,6 +78,28 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--size", default="320x240", help="per-camera video size WxH")
     d.add_argument("--no-video", action="store_true", help="skip rendering (summary only)")
     d.set_defaults(func=_cmd_demo)
+
+    c = sub.add_parser("collect", help="collect scripted demonstrations into a Zarr store (resumable)")
+    c.add_argument("--furniture", default="square_table", choices=["square_table", "one_leg"])
+    c.add_argument("--episodes", type=int, default=300, help="kept episodes the store should hold")
+    c.add_argument("--randomness", default="med", choices=["low", "med", "high"])
+    c.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode k uses seed + k")
+    c.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    c.add_argument("--out", required=True, help="store folder (created, or resumed when it exists)")
+    c.add_argument("--keep-failed", action="store_true", help="also store episodes whose task failed")
+    c.add_argument("--jitter-pos", type=float, default=0.001, help="per-step jitter of part positions, m")
+    c.add_argument("--jitter-yaw-deg", type=float, default=0.5, help="per-step jitter of part yaw, degrees")
+    c.add_argument("--no-jitter", action="store_true")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=_cmd_collect)
+
+    p_rep = sub.add_parser("replay", help="render a stored episode by restoring its simulator states")
+    p_rep.add_argument("store")
+    p_rep.add_argument("--episode", type=int, default=0)
+    p_rep.add_argument("--camera", default="front")
+    p_rep.add_argument("--size", default="320x240", help="video size WxH")
+    p_rep.add_argument("--out", default=None, help="mp4 path (default: <store>_ep<k>_<camera>.mp4 beside the store)")
+    p_rep.set_defaults(func=_cmd_replay)
 
     r = sub.add_parser("render", help="write PNGs (RGB | segmentation) of the scene's cameras at reset")
     r.add_argument("--furniture", default="square_table", choices=["square_table", "one_leg"])
@@ -69,7 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ValueError, KeyError) as e:
+    except (ValueError, KeyError, IndexError) as e:
+        print(f"qdp {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:  # StoreError, MissingAssetError, rendering set-up
         print(f"qdp {args.command}: error: {e}", file=sys.stderr)
         return 2
 
