@@ -159,29 +159,6 @@ class SkillMachine:
         return float(reference + wrap_angle(part_yaw - reference, np.pi / 2))
 
 
-def _entry_point(poly: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
-    """First point where the line ``origin + t * direction`` enters the convex polygon
-    ``poly`` (corners in any order), or None if it misses."""
-    centre = poly.mean(axis=0)
-    order = np.argsort(np.arctan2(poly[:, 1] - centre[1], poly[:, 0] - centre[0]))
-    poly = poly[order]
-    ts = []
-    for k in range(len(poly)):
-        a, b = poly[k], poly[(k + 1) % len(poly)]
-        e = b - a
-        den = direction[0] * (-e[1]) - direction[1] * (-e[0])
-        if abs(den) < 1e-12:
-            continue
-        rhs = a - origin
-        t = (rhs[0] * (-e[1]) - rhs[1] * (-e[0])) / den
-        u = (direction[0] * rhs[1] - direction[1] * rhs[0]) / den
-        if 0.0 <= u <= 1.0:
-            ts.append(t)
-    if not ts:
-        return None
-    return origin + min(ts) * direction
-
-
 def _rotate_towards(R: np.ndarray, R_goal: np.ndarray, max_angle: float) -> np.ndarray:
     """``R`` rotated towards ``R_goal`` by at most ``max_angle`` (about the connecting axis)."""
     E = R_goal @ R.T
@@ -202,171 +179,87 @@ def _rotate_towards(R: np.ndarray, R_goal: np.ndarray, max_angle: float) -> np.n
 
 # =============================================================================== stabilize
 class Stabilize(SkillMachine):
-    """Push the tabletop into the fixture corner: first forwards against the long front wall
-    (which squares it), then sideways along that wall into the corner. Each push starts from a
-    point on the face where the closed fingers come down clear of the standing legs (the hand
-    itself is 45 mm above the tool centre, above the legs)."""
+    """Push the tabletop into the fixture corner by pressing on it from above: the closed
+    fingertips come down on its face near the centre and press (about 4 N), the wrist turns
+    to square it with the walls, then the hand drags it into the corner, where the walls stop
+    it. The hand stays above the tabletop the whole time, so standing legs are never touched.
+    """
 
     class Phase(Enum):
         RISE = auto()
         ABOVE = auto()
-        LOWER = auto()
-        PUSH = auto()
-        CLEAR = auto()
+        PRESS = auto()
+        TURN = auto()
+        DRAG = auto()
+        SETTLE = auto()
+        LIFT = auto()
         DONE = auto()
 
-    # (push direction, bias towards the other wall): forwards, then sideways into the corner.
-    PUSHES = ((np.array([1.0, 0.0]), np.array([0.0, 0.0])), (np.array([0.0, 1.0]), np.array([0.25, 0.0])))
-    # Used instead of a forward push whose fingers would land on a leg, or that stalled: press
-    # the face looking away from the side wall and drag the tabletop forwards by friction.
-    DRAG = (np.array([0.0, 1.0]), np.array([1.0, 0.0]))
-    FINGERS_HALF_ALONG = 0.03  # m, half-extent of the closed fingers along the push
-    FINGERS_HALF_ACROSS = 0.035
+    PAD_BELOW_TCP = 0.043  # m, finger pads' lowest point below the tool centre
+    PRESS_DEPTH = 0.005  # m, goal below the tabletop's face (the OSC's stiffness makes the force)
+    OVERSHOOT = 0.006  # m, drag goal past the corner pose, along each wall's normal
 
-    def __init__(self, *a, **kw):
-        super().__init__(*a, **kw)
-        self.push_index = 0
-        self.rounds = 0
-        self.clearance = 0.0
-        self._drag = False
+    def _top(self, obs) -> np.ndarray:
+        return _pose(obs["parts"][self.part])
 
-    def _top(self, obs):
-        T = _pose(obs["parts"][self.part])
-        return T
-
-    FINGER_FRONT = 0.024  # m, closed fingers' front ahead of the tool centre along the push
-
-    def _push_plan(self, obs):
-        """Start point, direction, tool yaw and goal of the next push.
-
-        Lanes run parallel to the push direction, offset sideways from the tabletop's centre;
-        the first lane whose start point (45 mm before the tabletop's outline) is clear of the
-        legs is taken. The goal puts the fingers' front 5 mm past where the tabletop's face
-        will be once it sits against the wall.
-        """
-        d2, bias = self.DRAG if self._drag else self.PUSHES[self.push_index]
+    def _press_z(self, obs) -> float:
         T = self._top(obs)
-        H = self.spec.parts[self.part].half_extents[0]
-        direction = np.array([d2[0] + bias[0], d2[1] + bias[1], 0.0])
-        direction /= np.linalg.norm(direction)
-        perp = np.array([-direction[1], direction[0], 0.0])
-        corners = np.array([T[:3, 3] + H * (sx * T[:3, 0] + sz * T[:3, 2]) for sx in (-1, 1) for sz in (-1, 1)])
-        c = T[:3, 3].copy()
-        chosen, best = None, -np.inf
-        offsets = (0.0, 0.02, -0.02, 0.04, -0.04, 0.06, -0.06)
-        psi = float(wrap_angle(yaw_of(T[:3, :3]), np.pi / 2))
-        if abs(psi) > np.deg2rad(1.5):
-            # A tabletop jammed askew between the walls turns flush only under a torque: push
-            # off-centre, on the side that turns it back. With the lane offset along
-            # perp = z x direction, a push gives tau_z = -offset * F, clockwise for offset > 0.
-            sgn = np.sign(psi)
-            offsets = (0.06 * sgn, 0.045 * sgn, 0.03 * sgn) + offsets
-        for off in offsets:
-            lane = c + perp * off
-            entry = _entry_point(corners[:, :2], lane[:2], direction[:2])
-            if entry is None:
-                continue
-            start = np.array([entry[0], entry[1], self.cfg.push_z]) - direction * 0.045
-            clearance = self._lane_clearance(obs, start, direction)
-            if clearance >= 0.0:
-                chosen, best = start, clearance
-                break
-            if clearance > best:
-                chosen, best = start, clearance
-        tgt = obs["stabilize_target"][:3]
-        if self._drag:
-            # Press 15 mm into the face (the wall holds it) and move forwards as far as the
-            # tabletop still has to go, +1 cm.
-            along = max(float((tgt[:2] - chosen[:2]) @ d2) - H - self.FINGER_FRONT + 0.015, 0.0)
-            fwd = max(float((tgt[:2] - T[:2, 3]) @ bias) + 0.01, 0.0)
-            goal = chosen + np.array([d2[0], d2[1], 0.0]) * along + np.array([bias[0], bias[1], 0.0]) * fwd
-            direction = (goal - chosen) / max(np.linalg.norm(goal - chosen), 1e-9)
-        else:
-            along_goal = float((tgt[:2] - chosen[:2]) @ d2) - H - self.FINGER_FRONT + 0.005
-            goal = chosen + direction * max(along_goal / max(direction[:2] @ d2, 1e-6), 0.0)
-        yaw = float(np.arctan2(direction[1], direction[0])) + np.pi / 2  # closing axis along the push
-        self.clearance = best
-        return chosen, direction, yaw, goal
-
-    def _lane_clearance(self, obs, start: np.ndarray, direction: np.ndarray) -> float:
-        """Smallest gap (m, negative when overlapping) between the closed fingers lowered at
-        ``start`` and any other part, with a 1 cm margin."""
-        perp = np.array([-direction[1], direction[0]])
-        L, W = self.FINGERS_HALF_ALONG, self.FINGERS_HALF_ACROSS
-        gap = np.inf
-        for i, p in enumerate(obs["parts"]):
-            if i == self.part:
-                continue
-            r = p[:2] - start[:2]
-            leg_r = np.hypot(*self.spec.parts[i].half_extents[::2]) + 0.01
-            gap = min(gap, max(abs(r @ direction[:2]) - L, abs(r @ perp) - W) - leg_r)
-        return float(gap)
+        face = T[2, 3] + self.spec.parts[self.part].half_extents[1]
+        return face - self.PRESS_DEPTH + self.PAD_BELOW_TCP
 
     def update(self, obs: dict) -> None:
         Ph = self.Phase
         ee = obs["robot"]["ee_pos"]
-        st = P.scene_state_from_obs(obs)
-        if self.phase is None:
-            self._enter(Ph.RISE, [ee[0], ee[1], max(ee[2], self.cfg.safe_z)], R_DOWN, 1.0, noisy=True)
-            return
-        if self.phase == Ph.RISE and self._phase_over(obs):
-            if P.stabilized(self.spec, st):
-                self._enter(Ph.DONE, ee, self.goal.R, 1.0)
-                self.finished = True
-                return
-            self._plan_next(obs)
-        elif self.phase == Ph.ABOVE and self._phase_over(obs):
-            self._enter(Ph.LOWER, self._start, self._R, 1.0, timeout=20)
-        elif self.phase == Ph.LOWER and self._phase_over(obs):
-            # Push just far enough to put the tabletop against the wall (+5 mm), not past it:
-            # a hand driven far beyond the wall squeezes the soft contacts and the tabletop
-            # springs back when released.
-            goal = self._push_goal + (ee - self._start) * [1, 1, 0]
-            self._enter(Ph.PUSH, goal, self._R, 1.0, timeout=45, threshold=0.0, speed=0.012)
-        elif self.phase == Ph.PUSH:
-            if self.k == 1:
-                self._stall_ref = ee.copy()
-            stalled = self.k >= 15 and np.linalg.norm(ee[:2] - self._stall_ref[:2]) < 0.01
-            if self.k % 15 == 0:
-                self._stall_ref = ee.copy()
-            if self._push_done(obs) or self._timed_out() or stalled:
-                self._enter(Ph.CLEAR, ee - self._dir * 0.01 + [0, 0, self.cfg.safe_z - ee[2]], self._R, 1.0, timeout=15)
-        elif self.phase == Ph.CLEAR and self._phase_over(obs):
-            if P.stabilized(self.spec, st):
-                self._enter(Ph.DONE, ee, self.goal.R, 1.0)
-                self.finished = True
-                return
-            self.push_index += 1
-            if self.push_index >= len(self.PUSHES):
-                self.push_index = 0
-                self.rounds += 1
-                if self.rounds > self.cfg.max_retries:
-                    self.failed = self.finished = True
-                    self._enter(Ph.DONE, ee, self.goal.R, 1.0)
-                    return
-            self._plan_next(obs)
-
-    def _plan_next(self, obs) -> None:
-        self._drag = False
-        start, self._dir, yaw, self._push_goal = self._push_plan(obs)
-        if self.clearance < 0.0 and self.push_index == 0:
-            # No lane where the fingers come down clear of the legs: drag instead.
-            self._drag = True
-            start, self._dir, yaw, self._push_goal = self._push_plan(obs)
-        self._R = rot_z(yaw) @ R_DOWN
-        self._start = start
-        self._enter(self.Phase.ABOVE, start + [0, 0, self.cfg.safe_z - start[2]], self._R, 1.0, timeout=40)
-
-    def _push_done(self, obs) -> bool:
+        R_now = quat_to_mat(obs["robot"]["ee_quat"])
         T = self._top(obs)
         tgt = obs["stabilize_target"]
-        yaw_ok = abs(float(wrap_angle(yaw_of(T[:3, :3]), np.pi / 2))) < np.deg2rad(2.0)
-        d2 = self.PUSHES[self.push_index][0]
-        if self._drag:
-            return yaw_ok and np.linalg.norm(T[:2, 3] - tgt[:2]) < 0.004
-        if self.push_index == 0:  # first push of a round: against its wall
-            return yaw_ok and float(T[:2, 3] @ d2) >= float(tgt[:2] @ d2) - 0.002
-        return yaw_ok and np.linalg.norm(T[:2, 3] - tgt[:2]) < 0.002
+        if self.phase is None:
+            self._enter(Ph.RISE, [ee[0], ee[1], max(ee[2], self.cfg.safe_z)], R_now, 1.0, noisy=True)
+            return
+        if self.phase == Ph.RISE and self._phase_over(obs):
+            if P.stabilized(self.spec, P.scene_state_from_obs(obs)):
+                self._finish(obs)
+                return
+            # Press point: the tabletop's centre (solid; the holes are near the corners).
+            self._psi = float(wrap_angle(yaw_of(T[:3, :3]), np.pi / 2))
+            yaw = yaw_of(R_now @ R_DOWN.T)
+            self._yaw0 = float(yaw + wrap_angle(0.0 - yaw, np.pi / 2))  # any square tool yaw
+            self._R0 = rot_z(self._yaw0) @ R_DOWN
+            self._enter(Ph.ABOVE, [T[0, 3], T[1, 3], self.cfg.safe_z], self._R0, 1.0, timeout=40, noisy=True)
+        elif self.phase == Ph.ABOVE and self._phase_over(obs):
+            self._enter(Ph.PRESS, [T[0, 3], T[1, 3], self._press_z(obs)], self._R0, 1.0, timeout=20,
+                        threshold=self.PRESS_DEPTH + 0.004)
+        elif self.phase == Ph.PRESS and self._phase_over(obs):
+            # Turn the wrist by the tabletop's yaw error: the pressed fingertips turn it.
+            self._enter(Ph.TURN, [T[0, 3], T[1, 3], self._press_z(obs)], rot_z(self._yaw0 - self._psi) @ R_DOWN, 1.0,
+                        timeout=15, threshold=self.PRESS_DEPTH + 0.004)
+        elif self.phase == Ph.TURN and self._phase_over(obs):
+            # Drag: move the pressed point by the offset that brings the tabletop's centre to
+            # the corner pose, plus a little overshoot into both walls.
+            d = tgt[:2] - T[:2, 3] + self.OVERSHOOT
+            goal = np.array([ee[0] + d[0], ee[1] + d[1], self._press_z(obs)])
+            self._enter(Ph.DRAG, goal, R_now, 1.0, timeout=40, threshold=0.0, speed=0.01)
+        elif self.phase == Ph.DRAG:
+            done = np.linalg.norm(T[:2, 3] - tgt[:2]) < 0.003
+            if done or self._timed_out() or (self.k > 5 and np.linalg.norm(ee[:2] - self.goal.pos[:2]) < 0.002):
+                self._enter(Ph.SETTLE, ee, R_now, 1.0, timeout=3, threshold=0.0)
+        elif self.phase == Ph.SETTLE and self._timed_out():
+            self._enter(Ph.LIFT, [ee[0], ee[1], self.cfg.safe_z], R_now, 1.0, timeout=15)
+        elif self.phase == Ph.LIFT and self._phase_over(obs):
+            if P.stabilized(self.spec, P.scene_state_from_obs(obs)):
+                self._finish(obs)
+                return
+            self.retries += 1
+            if self.retries > self.cfg.max_retries:
+                self.failed = self.finished = True
+                self._enter(Ph.DONE, ee, R_now, 1.0)
+                return
+            self.phase = Ph.RISE  # plan another press-turn-drag from where it is now
+            self.k = self.goal.timeout
+
+    def _finish(self, obs) -> None:
+        self._enter(self.Phase.DONE, obs["robot"]["ee_pos"], quat_to_mat(obs["robot"]["ee_quat"]), 1.0)
+        self.finished = True
 
 
 # ================================================================================== grasp
