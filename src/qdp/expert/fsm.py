@@ -39,7 +39,6 @@ class ExpertConfig:
         pos_threshold: L1 position error that ends a motion state.
         yaw_threshold: yaw error that ends a motion state.
         timeout: steps after which a state ends anyway (FurnitureBench: 25).
-        push_z: tool-centre height while pushing the tabletop (pads 5 mm above the table).
         grasp_above: tool centre above a leg's frame origin when grasping (its body's middle).
         target_noise_pos / target_noise_rot: std of the per-state goal noise.
         insert_noise_prob / insert_noise_pos / insert_noise_rot: insertion action noise.
@@ -54,7 +53,6 @@ class ExpertConfig:
     pos_threshold: float = 0.006
     yaw_threshold: float = np.deg2rad(4.0)
     timeout: int = 25
-    push_z: float = 0.048
     grasp_above: float = 0.015
     target_noise_pos: float = 0.003
     target_noise_rot: float = np.deg2rad(3.0)
@@ -154,9 +152,11 @@ class SkillMachine:
         raise NotImplementedError
 
     # -- shared geometry -------------------------------------------------------
-    def _tool_yaw_for_faces(self, part_yaw: float, reference: float) -> float:
-        """Tool yaw putting the fingers on a pair of faces of a square part, nearest ``reference``."""
-        return float(reference + wrap_angle(part_yaw - reference, np.pi / 2))
+    def _grasp_point(self, obs) -> np.ndarray:
+        """World position of the part's grasp point: its frame origin + ``grasp_above`` along
+        its axis (the middle of a leg's body)."""
+        T = _pose(obs["parts"][self.part])
+        return (T @ np.array([0.0, self.cfg.grasp_above, 0.0, 1.0]))[:3]
 
 
 def _rotate_towards(R: np.ndarray, R_goal: np.ndarray, max_angle: float) -> np.ndarray:
@@ -277,10 +277,6 @@ class Grasp(SkillMachine):
         DONE = auto()
 
     FINGER_REACH = 0.055  # m from the leg axis to the outside of an open finger
-
-    def _grasp_point(self, obs) -> np.ndarray:
-        T = _pose(obs["parts"][self.part])
-        return (T @ np.array([0.0, self.cfg.grasp_above, 0.0, 1.0]))[:3]
 
     def _grasp_yaw(self, obs) -> float:
         T = _pose(obs["parts"][self.part])
@@ -446,10 +442,6 @@ class Screw(SkillMachine):
         DONE = auto()
 
     Q7_LIMIT = 2.75  # rad, a margin inside the Panda's +-2.8973
-
-    def _grasp_point(self, obs) -> np.ndarray:
-        T = _pose(obs["parts"][self.part])
-        return (T @ np.array([0.0, self.cfg.grasp_above, 0.0, 1.0]))[:3]
 
     def _screw_yaw(self, obs) -> float:
         """Grasp yaw whose turn keeps wrist joint 7 inside its range (yaw = const - q7)."""
