@@ -26,6 +26,7 @@ from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.transforms import make_pose, quat_to_mat, rot_z, wrap_angle, yaw_of
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z down; fingers close along the tool's y axis
+PAD_BELOW_TCP = 0.050  # m, lowest point of the Panda's finger pads below the tool centre
 
 
 @dataclass(frozen=True)
@@ -180,7 +181,7 @@ def _rotate_towards(R: np.ndarray, R_goal: np.ndarray, max_angle: float) -> np.n
 # =============================================================================== stabilize
 class Stabilize(SkillMachine):
     """Push the tabletop into the fixture corner by pressing on it from above: the closed
-    fingertips come down on its face near the centre and press (about 4 N), the wrist turns
+    fingertips come down on its face near the centre and press (about 10 N), the wrist turns
     to square it with the walls, then the hand drags it into the corner, where the walls stop
     it. The hand stays above the tabletop the whole time, so standing legs are never touched.
     """
@@ -195,8 +196,7 @@ class Stabilize(SkillMachine):
         LIFT = auto()
         DONE = auto()
 
-    PAD_BELOW_TCP = 0.043  # m, finger pads' lowest point below the tool centre
-    PRESS_DEPTH = 0.005  # m, goal below the tabletop's face (the OSC's stiffness makes the force)
+    PRESS_DEPTH = 0.012  # m, goal below the tabletop's face: the OSC's stiffness makes ~10 N
     OVERSHOOT = 0.006  # m, drag goal past the corner pose, along each wall's normal
 
     def _top(self, obs) -> np.ndarray:
@@ -205,7 +205,7 @@ class Stabilize(SkillMachine):
     def _press_z(self, obs) -> float:
         T = self._top(obs)
         face = T[2, 3] + self.spec.parts[self.part].half_extents[1]
-        return face - self.PRESS_DEPTH + self.PAD_BELOW_TCP
+        return face - self.PRESS_DEPTH + PAD_BELOW_TCP
 
     def update(self, obs: dict) -> None:
         Ph = self.Phase
@@ -442,6 +442,16 @@ class Screw(SkillMachine):
         DONE = auto()
 
     Q7_LIMIT = 2.75  # rad, a margin inside the Panda's +-2.8973
+    PAD_CLEARANCE = 0.006  # m, pads kept above the tabletop's face (else the turn drags it)
+
+    def _screw_point(self, obs) -> np.ndarray:
+        """The grasp point, raised where needed so the pads stay clear of the tabletop as the
+        leg sinks."""
+        g = self._grasp_point(obs)
+        top = _pose(obs["parts"][self.spec.part_id(self.spec.base)])
+        face = top[2, 3] + self.spec.parts[self.spec.part_id(self.spec.base)].half_extents[1]
+        g[2] = max(g[2], face + PAD_BELOW_TCP + self.PAD_CLEARANCE)
+        return g
 
     def _screw_yaw(self, obs) -> float:
         """Grasp yaw whose turn keeps wrist joint 7 inside its range (yaw = const - q7)."""
@@ -467,23 +477,24 @@ class Screw(SkillMachine):
         R_now = quat_to_mat(obs["robot"]["ee_quat"])
         if self.phase is None:
             self._yaw = self._screw_yaw(obs)
-            g = self._grasp_point(obs)
+            g = self._screw_point(obs)
             self._enter(Ph.APPROACH, g + [0, 0, 0.03], rot_z(self._yaw) @ R_DOWN, -1.0, timeout=30)
             return
         if self.phase in (Ph.OPEN, Ph.RAISE, Ph.APPROACH) and self._assembled(obs):
             self._enter(Ph.BACK_OFF, ee + [0, 0, 0.05], R_now, -1.0, timeout=10)
             return
         if self.phase == Ph.APPROACH and self._phase_over(obs):
-            self._enter(Ph.DESCEND, self._grasp_point(obs), self.goal.R, -1.0, timeout=15, threshold=0.004)
+            self._enter(Ph.DESCEND, self._screw_point(obs), self.goal.R, -1.0, timeout=15, threshold=0.004)
         elif self.phase == Ph.DESCEND and self._phase_over(obs):
-            self._enter(Ph.CLOSE, self._grasp_point(obs), self.goal.R, 1.0, timeout=4, threshold=0.0)
+            self._enter(Ph.CLOSE, self._screw_point(obs), self.goal.R, 1.0, timeout=4, threshold=0.0)
         elif self.phase == Ph.CLOSE and self._timed_out():
             if int(obs["engaged"][self.contact]) != self.part:
                 self.failed = self.finished = True
                 self._enter(Ph.DONE, ee, R_now, -1.0)
                 return
-            g = self._grasp_point(obs)
-            self._enter(Ph.TURN, g - [0, 0, self.cfg.screw_press], rot_z(self._yaw + self.cfg.screw_turn) @ R_DOWN,
+            g = self._screw_point(obs)
+            press = min(self.cfg.screw_press, max(self._grasp_point(obs)[2] - g[2] + self.cfg.screw_press, 0.002))
+            self._enter(Ph.TURN, g - [0, 0, press], rot_z(self._yaw + self.cfg.screw_turn) @ R_DOWN,
                         1.0, timeout=14)
         elif self.phase == Ph.TURN and self._phase_over(obs):
             self._enter(Ph.OPEN, ee, R_now, -1.0, timeout=3, threshold=0.0)
@@ -496,7 +507,7 @@ class Screw(SkillMachine):
                 self._enter(Ph.DONE, ee, R_now, -1.0)
                 return
             self._yaw = self._screw_yaw(obs)
-            g = self._grasp_point(obs)
+            g = self._screw_point(obs)
             self._enter(Ph.APPROACH, g + [0, 0, 0.012], rot_z(self._yaw) @ R_DOWN, -1.0, timeout=12)
         elif self.phase == Ph.BACK_OFF and self._phase_over(obs):
             self._enter(Ph.DONE, ee, R_now, -1.0)
