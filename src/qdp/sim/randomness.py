@@ -49,12 +49,13 @@ DEFAULT_LAYOUT = np.array(
 # "High" randomness: three stored scattered layouts (x, y, yaw per part).
 HIGH_LAYOUTS = np.array(
     [
-        [[0.407, 0.059, -0.734], [0.531, -0.062, -0.654], [0.589, 0.064, 0.086], [0.536, -0.141, -0.421], [0.465, -0.084, 0.025]],
-        [[0.406, -0.032, -0.386], [0.534, 0.059, -0.746], [0.402, -0.186, -0.013], [0.536, -0.055, 0.436], [0.613, -0.148, 0.364]],
-        [[0.395, 0.06, 0.299], [0.582, -0.039, 0.218], [0.467, -0.159, -0.408], [0.416, -0.071, -0.244], [0.553, 0.076, 0.328]],
+        [[0.529, 0.049, -0.328], [0.415, 0.177, 0.367], [0.599, -0.1, 0.431], [0.526, -0.097, -0.47], [0.431, -0.154, 0.691]],
+        [[0.396, -0.12, -0.188], [0.401, 0.06, -0.269], [0.532, -0.165, 0.211], [0.535, -0.068, -0.681], [0.437, 0.188, 0.446]],
+        [[0.535, -0.007, 0.068], [0.585, -0.148, 0.664], [0.509, -0.126, -0.533], [0.429, -0.172, 0.202], [0.396, -0.047, -0.307]],
     ]
 )
-"""Drawn once (uniform over the workspace, yaw in +-45 degrees, numpy seed 2026) and stored."""
+"""Drawn once (uniform over the workspace, yaw in +-45 degrees, numpy seed 2026, kept when
+:func:`layout_ok` accepts them: nothing stands in the tabletop's corner pose) and stored."""
 
 PART_MARGIN = 0.012  # m between footprints: room for a finger
 MAX_TRIES = 1000
@@ -108,6 +109,13 @@ def layout_ok(spec: FurnitureSpec, layout: np.ndarray, fixture: FixtureSpec = Fi
     """Whether a ``(P, 3)`` (x, y, yaw) layout is valid; parts in ``skip`` are ignored."""
     polys = {i: _corners(spec, i, *layout[i]) for i in range(len(layout)) if i not in skip}
     walls = fixture_footprints(fixture)
+    # Nothing may stand where the tabletop must go: its pose pushed into the fixture corner.
+    base = spec.part_id(spec.base)
+    H = spec.parts[base].half_extents[0]
+    corner = _corners(spec, base, fixture.corner[0] - H, fixture.corner[1] - H, 0.0)
+    for i, p in polys.items():
+        if i != base and not _separated(p, corner, PART_MARGIN):
+            return False
     for i, p in polys.items():
         x, y = layout[i, :2]
         if not (WORKSPACE_X[0] <= x <= WORKSPACE_X[1] and WORKSPACE_Y[0] <= y <= WORKSPACE_Y[1]):
