@@ -9,7 +9,6 @@ episodes in flight; running the same command again skips every seed already atte
 
 from __future__ import annotations
 
-import os
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass

@@ -153,19 +153,3 @@ class OperationalSpaceController:
         np.minimum(out, self.torque_limits, out=out)
         np.maximum(out, self._neg_limits, out=out)
         return out
-
-
-def _rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Rotation vector ``(3,)`` (world frame) taking ``R`` to ``R_target``."""
-    E = R_target @ R.T
-    c = min(max((E[0, 0] + E[1, 1] + E[2, 2] - 1.0) / 2.0, -1.0), 1.0)
-    w = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-    s = 0.5 * np.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
-    if s < 1e-9:
-        if c > 0:
-            return w / 2.0
-        # 180 degrees: axis from the symmetric part.
-        B = (E + np.eye(3)) / 2.0
-        axis = B[:, int(np.argmax(np.diag(B)))]
-        return np.pi * axis / np.linalg.norm(axis)
-    return w * (np.arctan2(s, c) / (2.0 * s))

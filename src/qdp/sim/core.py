@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from qdp.assembly.furniture import FurnitureSpec, PartKind, get_furniture
+from qdp.assembly.furniture import FurnitureSpec, get_furniture
 from qdp.assembly.predicates import SceneState
-from qdp.assembly.transforms import make_pose, mat_to_quat, quat_to_mat, rot_x, rot_z
+from qdp.assembly.transforms import make_pose, mat_to_quat, rot_x, rot_z
 from qdp.sim.controller import OperationalSpaceController, OSCGains
 from qdp.sim.robots import RobotSpec, get_robot
 from qdp.sim.scene import FixtureSpec, build_scene_xml
