@@ -276,9 +276,30 @@ class Grasp(SkillMachine):
         REOPEN = auto()
         DONE = auto()
 
-    FINGER_REACH = 0.055  # m from the leg axis to the outside of an open finger
+    # Open finger footprint (m): centre from the leg axis along the closing direction, and
+    # half-extents along the closing direction and across it (pads plus finger body).
+    FINGER_CENTRE, FINGER_HALF_CLOSING, FINGER_HALF_ACROSS = 0.052, 0.014, 0.024
+
+    def _finger_clearance(self, obs, centre: np.ndarray, yaw: float) -> float:
+        """Smallest gap (m) between the two open fingers, lowered around ``centre`` at tool
+        yaw ``yaw``, and any other part's footprint circle."""
+        u = np.array([-np.sin(yaw), np.cos(yaw)])  # closing axis
+        v = np.array([np.cos(yaw), np.sin(yaw)])
+        half = np.array([self.FINGER_HALF_CLOSING, self.FINGER_HALF_ACROSS])
+        gap = np.inf
+        for i, p in enumerate(obs["parts"]):
+            if i == self.part:
+                continue
+            r = np.hypot(*self.spec.parts[i].half_extents[::2])
+            for sgn in (-1.0, 1.0):
+                rel = p[:2] - (centre[:2] + sgn * self.FINGER_CENTRE * u)
+                local = np.abs(np.array([rel @ u, rel @ v])) - half
+                gap = min(gap, float(np.linalg.norm(np.maximum(local, 0.0))) - r)
+        return gap
 
     def _grasp_yaw(self, obs) -> float:
+        """The finger axis (one of the leg's two face pairs) with the most clearance from the
+        other parts; between near-equal ones, the smaller wrist turn."""
         T = _pose(obs["parts"][self.part])
         ee_R = quat_to_mat(obs["robot"]["ee_quat"])
         yaw_now = yaw_of(ee_R @ R_DOWN.T)
@@ -286,16 +307,8 @@ class Grasp(SkillMachine):
         best, best_score = None, -np.inf
         for k in range(4):
             yaw = leg_yaw + k * np.pi / 2
-            u = np.array([-np.sin(yaw), np.cos(yaw)])  # finger closing axis, world xy
-            clearance = np.inf
-            for i, p in enumerate(obs["parts"]):
-                if i == self.part:
-                    continue
-                for s in (-1.0, 1.0):
-                    f = T[:2, 3] + s * self.FINGER_REACH * u
-                    r = np.hypot(*self.spec.parts[i].half_extents[::2])
-                    clearance = min(clearance, np.linalg.norm(f - p[:2]) - r)
-            score = min(clearance, 0.05) - 0.01 * abs(float(wrap_angle(yaw - yaw_now)))
+            clearance = self._finger_clearance(obs, T[:3, 3], yaw)
+            score = min(clearance, 0.03) - 0.005 * abs(float(wrap_angle(yaw - yaw_now)))
             if score > best_score:
                 best, best_score = yaw, score
         return float(yaw_now + wrap_angle(best - yaw_now))
