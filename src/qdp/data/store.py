@@ -194,11 +194,6 @@ class DemoStore:
         sl = self.episode_slice(k)
         return {key: self.step_array(key, sl) for key in self.step_specs}
 
-    def attempted_seeds(self) -> np.ndarray:
-        a = self.root["meta/attempt_seed"]
-        n = int(self.attrs.get("attempts_committed", a.shape[0]))
-        return self._read(a, "meta/attempt_seed", slice(0, n))
-
 
 class DemoWriter:
     """Appends whole episodes to a store, creating it if needed (the only writer).
