@@ -18,3 +18,23 @@ def one_leg_env():
     env = AssemblyEnv(furniture="one_leg")
     yield env
     env.close()
+
+
+def _small_cfg():
+    from qdp.data.collect import CollectConfig
+
+    return CollectConfig(furniture="one_leg", randomness="low", episodes=2, seed=0, workers=1)
+
+
+SMALL_STORE_CFG = _small_cfg()
+
+
+@pytest.fixture(scope="session")
+def small_store(tmp_path_factory):
+    """Two scripted one_leg demonstrations (Low randomness) in a fresh store."""
+    from qdp.data.collect import collect
+
+    path = tmp_path_factory.mktemp("store") / "demo.zarr"
+    summary = collect(SMALL_STORE_CFG, path, progress=False)
+    assert summary["episodes_in_store"] == 2
+    return path

@@ -16,15 +16,7 @@ from qdp.data.replay import replay_episode
 from qdp.data.sampler import SequenceSampler, load_or_compute_stats, split_episodes, stats_path, window_indices
 from qdp.data.store import DemoStore, DemoWriter, StoreError
 
-CFG = CollectConfig(furniture="one_leg", randomness="low", episodes=2, seed=0, workers=1)
-
-
-@pytest.fixture(scope="module")
-def small_store(tmp_path_factory):
-    path = tmp_path_factory.mktemp("store") / "demo.zarr"
-    summary = collect(CFG, path, progress=False)
-    assert summary["episodes_in_store"] == 2
-    return path
+from conftest import SMALL_STORE_CFG as CFG
 
 
 def _snapshot(path):

@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--cameras", default="front,rear,left,right,wrist")
     r.add_argument("--out", default="outputs/render")
     r.set_defaults(func=_cmd_render)
+
+    from qdp.cli import train as _train
+
+    _train.register(sub)
     return p
 
 

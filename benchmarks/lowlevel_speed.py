@@ -1,0 +1,141 @@
+"""Speed of QDP's low level on this machine: inference latency per action chunk (cloud composition
++ encoder + DDIM decoder) at batch 1 and batched across environments, and training throughput
+(samples/s of one optimiser step on a batch of the preset's size) for every preset.
+
+Models are freshly initialised from the preset configs (speed does not depend on the weights), so
+the benchmark needs no trained checkpoint. Medians of repeated timings.
+
+    python benchmarks/lowlevel_speed.py --out results/lowlevel_speed.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+
+def _median_ms(fn, reps: int, warm: int = 2) -> float:
+    for _ in range(warm):
+        fn()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts) * 1000
+
+
+def build(preset: str):
+    from qdp.assembly.furniture import get_furniture
+    from qdp.models import Normalizer
+    from qdp.policies.qdp.config import get_preset
+    from qdp.policies.qdp.decoder import SkillDecoder, cond_dim
+    from qdp.policies.qdp.encoder import QueryCentricEncoder
+    from qdp.policies.qdp.states import rot_dim
+
+    p = get_preset(preset)
+    spec = get_furniture("square_table")
+    r = rot_dim(p.encoder.rotation)
+    nz = {"points": Normalizer([0.3, -0.3, 0.0], [0.8, 0.3, 0.4]), "ee": Normalizer(-np.ones(10), np.ones(10)),
+          "target": Normalizer(-np.ones(6 + r), np.ones(6 + r))}
+    enc = QueryCentricEncoder(p.encoder, 4, spec.n_parts, spec.n_contacts, nz).eval()
+    cd = cond_dim(p.decoder)
+    dec = SkillDecoder(p.decoder, 2, {"cond": Normalizer(-np.ones(cd), np.ones(cd)),
+                                      "action": Normalizer(-np.ones(10), np.ones(10))}).eval()
+    return p, spec, enc, dec
+
+
+def inference(preset: str, batches: list[int], reps: int) -> dict:
+    from qdp.perception.synthetic import SyntheticCloud
+
+    p, spec, enc, dec = build(preset)
+    sc = SyntheticCloud(spec, n_points=p.encoder.n_points)
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.array([0.5, 0.0, 0.05, 1, 0, 0, 0.0]), (spec.n_parts, 1))
+    out = {"n_points": p.encoder.n_points, "inference_steps": p.decoder.inference_steps, "batches": {}}
+    for B in batches:
+        q = torch.tensor([[2, 1, 0]] * B)
+        ee = torch.zeros(B, 10)
+        cond = torch.zeros(B, p.decoder.n_obs_steps, dec.cond_dim)
+
+        def compose():
+            return np.stack([sc.compose(poses, [0.5, 0, 0.2], [0, 1, 0, 0], 0.04, rng=rng).points for _ in range(B)])
+
+        pts = torch.from_numpy(compose())
+        t_cloud = _median_ms(compose, reps)
+        with torch.inference_mode():
+            t_enc = _median_ms(lambda: enc.estimate(pts, ee, q), reps)
+            t_dec = _median_ms(lambda: dec.sample(cond), reps)
+        total = t_cloud + t_enc + t_dec
+        out["batches"][str(B)] = {"cloud_ms": round(t_cloud, 2), "encoder_ms": round(t_enc, 2),
+                                  "decoder_ms": round(t_dec, 2), "chunk_ms": round(total, 2),
+                                  "chunk_ms_per_env": round(total / B, 2)}
+    return out
+
+
+def training(preset: str, reps: int, max_batch: int | None) -> dict:
+    p, spec, enc, dec = build(preset)
+    out = {}
+    for name, model, tcfg in (("encoder", enc, p.encoder_train), ("decoder", dec, p.decoder_train)):
+        B = min(tcfg.batch_size, max_batch or tcfg.batch_size)
+        model.train()
+        if name == "encoder":
+            batch = {"points": torch.rand(B, p.encoder.n_points, 3), "ee": torch.rand(B, 10),
+                     "query": torch.tensor([[2, 1, 0]] * B), "part_pos": torch.rand(B, 3),
+                     "part_rot": torch.rand(B, model.rot_dim), "contact_pos": torch.rand(B, 3),
+                     "contact_mask": torch.ones(B)}
+        else:
+            batch = {"cond": torch.rand(B, p.decoder.n_obs_steps, model.cond_dim),
+                     "action": torch.rand(B, p.decoder.horizon, 10)}
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+
+        def step():
+            loss, _ = model.compute_loss(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        ms = _median_ms(step, reps, warm=1)
+        out[name] = {"batch_size": B, "preset_batch_size": tcfg.batch_size, "step_ms": round(ms, 1),
+                     "samples_per_s": round(B / ms * 1000, 1),
+                     "params_M": round(sum(x.numel() for x in model.parameters()) / 1e6, 3)}
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presets", default="cpu,paper")
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--batches", default="1,5,10")
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--train-reps", type=int, default=5)
+    ap.add_argument("--paper-max-batch", type=int, default=64,
+                    help="cap the paper preset's training batch on CPU (its 256 is sized for a GPU)")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    res = {"command": "python benchmarks/lowlevel_speed.py " + " ".join(sys.argv[1:]), "cpu_count": os.cpu_count(),
+           "torch": torch.__version__, "device": "cpu", "results": {}}
+    for preset in a.presets.split(","):
+        for th in [int(t) for t in a.threads.split(",")]:
+            torch.set_num_threads(th)
+            key = f"{preset}/threads={th}"
+            res["results"][key] = {
+                "inference": inference(preset, [int(b) for b in a.batches.split(",")], a.reps),
+                "training": training(preset, a.train_reps, a.paper_max_batch if preset == "paper" else None),
+            }
+            print(key, res["results"][key])
+    if a.out:
+        from qdp.evaluation.video import write_json_atomic
+
+        write_json_atomic(a.out, res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,77 @@
+"""``qdp train encoder|decoder``: train QDP's low-level models with a named preset.
+
+A policy folder holds one sub-folder per model: ``encoder/`` and ``decoder_<skill>/``, each a run
+folder (``config.json``, ``metrics.jsonl``, ``checkpoints/``, ``model/``) that resumes when the
+command is run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from qdp.assembly.skills import Skill
+
+
+def _overrides(args) -> dict:
+    return {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+            "device": args.device, "num_workers": args.workers, "threads": args.threads}
+
+
+def _cmd_encoder(args: argparse.Namespace) -> int:
+    from qdp.policies.qdp.config import get_preset, override
+    from qdp.policies.qdp.train import train_encoder
+
+    p = get_preset(args.preset)
+    cfg = override(p.encoder, rotation=args.rotation, n_points=args.points)
+    res = train_encoder(args.store, Path(args.out) / "encoder", cfg, override(p.encoder_train, **_overrides(args)),
+                        resume=not args.no_resume, progress=not args.quiet)
+    print(json.dumps(res.__dict__, indent=1))
+    return 0
+
+
+def _cmd_decoder(args: argparse.Namespace) -> int:
+    from qdp.policies.qdp.config import get_preset, override
+    from qdp.policies.qdp.train import train_decoder
+
+    p = get_preset(args.preset)
+    cfg = override(p.decoder, rotation=args.rotation)
+    skills = [s.name.lower() for s in Skill] if args.skill == "all" else [Skill.parse(args.skill).name.lower()]
+    out = {}
+    for sk in skills:
+        res = train_decoder(args.store, sk, Path(args.out) / f"decoder_{sk}", cfg,
+                            override(p.decoder_train, **_overrides(args)), resume=not args.no_resume,
+                            progress=not args.quiet)
+        out[sk] = res.__dict__
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+def register(sub) -> None:
+    t = sub.add_parser("train", help="train QDP's encoder or skill decoders from a demonstration store")
+    tsub = t.add_subparsers(dest="model", required=True)
+
+    def common(q):
+        q.add_argument("--store", required=True, help="demonstration store (qdp collect)")
+        q.add_argument("--out", default="runs/qdp", help="policy folder (default runs/qdp)")
+        q.add_argument("--preset", default="cpu", help="named preset: cpu | paper | tiny")
+        q.add_argument("--rotation", default=None, choices=["rotinv", "quat"], help="rotation form (default: preset's)")
+        q.add_argument("--steps", type=int, default=None, help="override the preset's optimiser steps")
+        q.add_argument("--batch-size", type=int, default=None)
+        q.add_argument("--lr", type=float, default=None)
+        q.add_argument("--seed", type=int, default=None)
+        q.add_argument("--device", default=None, help="auto (GPU when present) | cpu | cuda | cuda:1")
+        q.add_argument("--workers", type=int, default=None, help="data-loader worker processes")
+        q.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+        q.add_argument("--no-resume", action="store_true", help="refuse to continue an existing run folder's checkpoints")
+        q.add_argument("--quiet", action="store_true")
+
+    e = tsub.add_parser("encoder", help="the query-centric encoder (all skills, synthetic clouds)")
+    common(e)
+    e.add_argument("--points", type=int, default=None, help="points per cloud (default: preset's)")
+    e.set_defaults(func=_cmd_encoder)
+    d = tsub.add_parser("decoder", help="a skill's diffusion action decoder (or all four)")
+    common(d)
+    d.add_argument("--skill", default="all", help="stabilize | grasp | insert | screw | all")
+    d.set_defaults(func=_cmd_decoder)

@@ -1,0 +1,162 @@
+"""Typed configurations of QDP's low level, with named presets.
+
+``cpu``: sized so the encoder and all four decoders train in well under two hours on 2 cores and
+one action chunk (encoder + DDIM decoder) takes about 25 ms at batch 1 on a laptop CPU.
+``paper``: the sizes of the paper and Diffusion Policy (4096 points, U-Net (256, 512, 1024)),
+for a GPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from typing import Any
+
+
+@dataclass
+class EncoderConfig:
+    """Query-centric encoder (the paper's Section IV-B, equation 2).
+
+    n_points: points per cloud. pointnet_dims: per-point layer widths; point_feat: projected
+    cloud feature. embed_dim: size of each of the skill / part / contact embeddings. ee_dim:
+    width of the end-effector layer. fusion_dims, dropout: the fusion MLP. rotation: ``rotinv``
+    (two angles, :mod:`qdp.policies.qdp.states`) or ``quat`` (the w/o rot-inv ablation).
+    alpha, beta, gamma: weights of the part-position, part-rotation and contact-position terms
+    (on normalised targets).
+    """
+
+    n_points: int = 1024
+    pointnet_dims: tuple[int, ...] = (64, 128, 256)
+    point_feat: int = 256
+    embed_dim: int = 32
+    ee_dim: int = 64
+    fusion_dims: tuple[int, ...] = (256, 256)
+    dropout: float = 0.1
+    rotation: str = "rotinv"
+    alpha: float = 1.0
+    beta: float = 0.5
+    gamma: float = 1.0
+    screw_cap: int = 50
+
+
+@dataclass
+class DecoderConfig:
+    """Per-skill diffusion action decoder (equations 3 and 4).
+
+    horizon / n_obs_steps / n_action_steps: Diffusion Policy's 16 / 2 / 8 (the robot executes
+    8 actions per chunk). down_dims, step_embed_dim, kernel_size, n_groups: the U-Net.
+    train_steps: DDPM steps (100, ``squaredcos_cap_v2``, epsilon prediction, clipped samples);
+    inference_steps: DDIM steps at run time. cond_noise_pos (m) / cond_noise_rot (rad): Gaussian
+    noise added to the true conditioning states while training, so the decoder tolerates the
+    encoder's estimation errors at run time (0 reproduces the paper).
+    """
+
+    horizon: int = 16
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    step_embed_dim: int = 64
+    kernel_size: int = 5
+    n_groups: int = 8
+    train_steps: int = 100
+    inference_steps: int = 8
+    rotation: str = "rotinv"
+    cond_noise_pos: float = 0.002
+    cond_noise_rot: float = 0.02
+    screw_cap: int | None = None
+
+
+@dataclass
+class TrainConfig:
+    """The one training loop's settings (AdamW + cosine schedule with warm-up + EMA)."""
+
+    steps: int = 3000
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup_steps: int = 200
+    ema: bool = True
+    ema_power: float = 0.75
+    val_every: int = 500
+    val_batches: int = 8
+    checkpoint_every: int = 1000
+    log_every: int = 50
+    seed: int = 0
+    device: str = "auto"
+    num_workers: int = 0
+    val_ratio: float = 0.05
+    threads: int | None = None
+
+
+@dataclass
+class Preset:
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    encoder_train: TrainConfig = field(default_factory=TrainConfig)
+    decoder_train: TrainConfig = field(default_factory=TrainConfig)
+
+
+PRESETS: dict[str, Preset] = {
+    "cpu": Preset(
+        encoder=EncoderConfig(),
+        decoder=DecoderConfig(),
+        encoder_train=TrainConfig(steps=4000, batch_size=32, lr=1e-3, warmup_steps=200, threads=1),
+        decoder_train=TrainConfig(steps=3000, batch_size=64, lr=1e-3, warmup_steps=200, threads=1),
+    ),
+    "paper": Preset(
+        encoder=EncoderConfig(n_points=4096, pointnet_dims=(64, 128, 256, 512), point_feat=512, embed_dim=64,
+                              ee_dim=128, fusion_dims=(512, 256), dropout=0.1),
+        decoder=DecoderConfig(down_dims=(256, 512, 1024), step_embed_dim=256, inference_steps=10),
+        encoder_train=TrainConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=500, num_workers=8,
+                                  val_every=5000, checkpoint_every=10_000),
+        decoder_train=TrainConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=500,
+                                  val_every=5000, checkpoint_every=10_000),
+    ),
+    "tiny": Preset(
+        encoder=EncoderConfig(n_points=128, pointnet_dims=(16, 32), point_feat=32, embed_dim=8, ee_dim=16,
+                              fusion_dims=(32,), dropout=0.0),
+        decoder=DecoderConfig(down_dims=(16, 32), step_embed_dim=16, n_groups=4, inference_steps=4),
+        encoder_train=TrainConfig(steps=2, batch_size=4, val_every=2, checkpoint_every=2, log_every=1, warmup_steps=1),
+        decoder_train=TrainConfig(steps=2, batch_size=4, val_every=2, checkpoint_every=2, log_every=1, warmup_steps=1),
+    ),
+}
+"""Named presets; ``tiny`` exists for tests and smoke runs."""
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+def to_dict(cfg: Any) -> dict:
+    return asdict(cfg)
+
+
+def from_dict(cls, d: dict):
+    """Build dataclass ``cls`` from a dict, refusing unknown keys (a config of another version)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{cls.__name__}: expected a mapping, got {type(d).__name__}")
+    names = {f.name: f for f in fields(cls)}
+    unknown = set(d) - set(names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)} (a config of another qdp version?)")
+    kw = {}
+    for k, v in d.items():
+        if is_dataclass(names[k].type):
+            v = from_dict(names[k].type, v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kw[k] = v
+    return cls(**kw)
+
+
+def override(cfg, **kw):
+    """A copy of dataclass ``cfg`` with the given fields replaced (``None`` values ignored)."""
+    from dataclasses import replace
+
+    names = {f.name for f in fields(cfg)}
+    bad = set(kw) - names
+    if bad:
+        raise ValueError(f"{type(cfg).__name__} has no fields {sorted(bad)}")
+    return replace(cfg, **{k: v for k, v in kw.items() if v is not None})

@@ -1,0 +1,107 @@
+"""Per-skill diffusion action decoder (the paper's equations 3 and 4).
+
+A :class:`~qdp.models.ConditionalUnet1D` predicts the noise added to a normalised action chunk
+``(B, T, 10)`` (absolute end-effector position, 6-D rotation, gripper command), conditioned on
+the flattened queried states ``s = [s_i, s_j, s_e]`` of the last ``n_obs_steps`` steps. Trained
+with DDPM (100 steps, squared-cosine schedule, epsilon prediction, clipped samples) using
+``diffusers``' schedulers; sampled with DDIM in ``inference_steps`` steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from qdp.models import ConditionalUnet1D, Normalizer
+from qdp.policies.qdp.config import DecoderConfig, from_dict
+from qdp.policies.qdp.states import EE_DIM, rot_dim
+
+ACTION_DIM = 10
+
+
+def cond_dim(cfg: DecoderConfig) -> int:
+    """Per-step size of ``[s_i, s_j, s_e]``."""
+    return 3 + rot_dim(cfg.rotation) + 3 + EE_DIM
+
+
+def _schedulers(cfg: DecoderConfig):
+    from diffusers import DDIMScheduler, DDPMScheduler
+
+    kw = dict(num_train_timesteps=cfg.train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+              prediction_type="epsilon")
+    return DDPMScheduler(**kw, variance_type="fixed_small"), DDIMScheduler(**kw, set_alpha_to_one=True, steps_offset=0)
+
+
+class SkillDecoder(nn.Module):
+    """One skill's decoder with its normalisers (``cond`` (cond_dim,), ``action`` (10,)).
+
+    Shapes: ``cond (B, n_obs_steps, cond_dim)`` raw states; ``action (B, horizon, 10)`` raw.
+    """
+
+    kind = "qdp-decoder"
+
+    def __init__(self, cfg: DecoderConfig, skill: int, normalizers: dict[str, Normalizer]):
+        super().__init__()
+        self.cfg, self.skill = cfg, int(skill)
+        self.cond_dim = cond_dim(cfg)
+        self.net = ConditionalUnet1D(ACTION_DIM, self.cond_dim * cfg.n_obs_steps, cfg.step_embed_dim,
+                                     tuple(cfg.down_dims), cfg.kernel_size, cfg.n_groups)
+        missing = {"cond", "action"} - set(normalizers)
+        if missing:
+            raise ValueError(f"decoder normalisers missing {sorted(missing)}")
+        self.normalizers = normalizers
+        self.train_scheduler, self.sample_scheduler = _schedulers(cfg)
+        r = rot_dim(cfg.rotation)
+        noise = torch.zeros(self.cond_dim)
+        noise[:3] = cfg.cond_noise_pos
+        noise[3:3 + r] = cfg.cond_noise_rot
+        noise[3 + r:6 + r] = cfg.cond_noise_pos
+        self.register_buffer("cond_noise", noise, persistent=False)
+
+    def export_meta(self) -> dict:
+        return {"config": asdict(self.cfg), "skill": self.skill,
+                "normalizers": {k: v.state_dict() for k, v in self.normalizers.items()}}
+
+    @classmethod
+    def from_meta(cls, meta: dict) -> "SkillDecoder":
+        cfg = from_dict(DecoderConfig, meta["config"])
+        nz = {k: Normalizer.from_state_dict(v) for k, v in meta["normalizers"].items()}
+        return cls(cfg, meta["skill"], nz)
+
+    def _check_cond(self, cond: torch.Tensor) -> None:
+        want = (self.cfg.n_obs_steps, self.cond_dim)
+        if cond.dim() != 3 or tuple(cond.shape[1:]) != want:
+            raise ValueError(f"cond must be (B, {want[0]}, {want[1]}), got shape {tuple(cond.shape)}")
+
+    def _global_cond(self, cond: torch.Tensor) -> torch.Tensor:
+        return self.normalizers["cond"].normalize(cond).flatten(1)
+
+    def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        cond, action = batch["cond"], batch["action"]
+        self._check_cond(cond)
+        if self.training and bool((self.cond_noise > 0).any()):
+            cond = cond + torch.randn_like(cond) * self.cond_noise.to(cond)
+        x0 = self.normalizers["action"].normalize(action)
+        noise = torch.randn_like(x0)
+        k = torch.randint(0, self.cfg.train_steps, (x0.shape[0],), device=x0.device)
+        xk = self.train_scheduler.add_noise(x0, noise, k)
+        pred = self.net(xk, k, self._global_cond(cond))
+        loss = F.mse_loss(pred, noise)
+        return loss, {"loss": loss.item()}
+
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None,
+               steps: int | None = None) -> torch.Tensor:
+        """DDIM-sample raw action chunks ``(B, horizon, 10)`` for raw ``cond``."""
+        self._check_cond(cond)
+        g = self._global_cond(cond)
+        sch = self.sample_scheduler
+        sch.set_timesteps(steps or self.cfg.inference_steps)
+        x = torch.randn((cond.shape[0], self.cfg.horizon, ACTION_DIM), generator=generator, device="cpu").to(cond)
+        for t in sch.timesteps:
+            eps = self.net(x, t.to(cond.device), g)
+            x = sch.step(eps, t, x, generator=generator).prev_sample
+        return self.normalizers["action"].unnormalize(x)

@@ -1,0 +1,131 @@
+"""Query-centric encoder: scene cloud + end-effector state + query -> queried states.
+
+The paper's Section IV-B: a PointNet over the scene cloud; lookup-table embeddings of the skill
+``l``, the part ``i`` and the contact point ``j``; a fully connected layer on the end-effector
+state; all concatenated and fused by an MLP with dropout, which regresses the queried part's
+position ``P_i`` and rotation ``R_i`` and the contact point's position ``P_j``. Loss: equation 2,
+``alpha |P_i^ - P_i|^2 + beta |R_i^ - R_i|^2 + gamma |P_j^ - P_j|^2`` on normalised targets (the
+contact term masked for queries without a contact).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+import torch
+from torch import nn
+
+from qdp.models import Normalizer, PointNet
+from qdp.policies.qdp.config import EncoderConfig, from_dict
+from qdp.policies.qdp.states import EE_DIM, rot_dim
+
+
+class EncoderNet(nn.Module):
+    """The network, on normalised inputs.
+
+    Shapes: ``points (B, N, 3)``, ``ee (B, 10)``, ``query (B, 3)`` long ``[skill, part, contact]``
+    (contact ``-1`` = none) -> ``(B, 3 + rot_dim + 3)`` normalised ``[P_i, R_i, P_j]``.
+    """
+
+    def __init__(self, cfg: EncoderConfig, n_skills: int, n_parts: int, n_contacts: int):
+        super().__init__()
+        self.n_skills, self.n_parts, self.n_contacts = n_skills, n_parts, n_contacts
+        self.pointnet = PointNet(3, cfg.pointnet_dims, cfg.point_feat, norm="layer")
+        e = cfg.embed_dim
+        self.skill_emb = nn.Embedding(n_skills, e)
+        self.part_emb = nn.Embedding(n_parts, e)
+        self.contact_emb = nn.Embedding(n_contacts + 1, e)  # last row = no contact
+        self.ee = nn.Sequential(nn.Linear(EE_DIM, cfg.ee_dim), nn.ReLU())
+        layers: list[nn.Module] = []
+        d = cfg.point_feat + 3 * e + cfg.ee_dim
+        for h in cfg.fusion_dims:
+            layers += [nn.Linear(d, h), nn.ReLU(), nn.Dropout(cfg.dropout)]
+            d = h
+        self.fusion = nn.Sequential(*layers)
+        self.head = nn.Linear(d, 3 + rot_dim(cfg.rotation) + 3)
+
+    def forward(self, points: torch.Tensor, ee: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        contact = torch.where(query[:, 2] < 0, torch.full_like(query[:, 2], self.n_contacts), query[:, 2])
+        z = torch.cat([
+            self.pointnet(points),
+            self.skill_emb(query[:, 0]), self.part_emb(query[:, 1]), self.contact_emb(contact),
+            self.ee(ee),
+        ], dim=-1)
+        return self.head(self.fusion(z))
+
+
+class QueryCentricEncoder(nn.Module):
+    """The encoder with its normalisers (kept outside the network, saved with checkpoints).
+
+    ``normalizers``: ``points`` (3,), ``ee`` (10,), ``target`` (3 + rot_dim + 3,).
+    """
+
+    kind = "qdp-encoder"
+
+    def __init__(self, cfg: EncoderConfig, n_skills: int, n_parts: int, n_contacts: int,
+                 normalizers: dict[str, Normalizer]):
+        super().__init__()
+        self.cfg = cfg
+        self.net = EncoderNet(cfg, n_skills, n_parts, n_contacts)
+        self.rot_dim = rot_dim(cfg.rotation)
+        missing = {"points", "ee", "target"} - set(normalizers)
+        if missing:
+            raise ValueError(f"encoder normalisers missing {sorted(missing)}")
+        self.normalizers = normalizers
+        w = np.concatenate([np.full(3, cfg.alpha), np.full(self.rot_dim, cfg.beta), np.full(3, cfg.gamma)])
+        self.register_buffer("loss_weights", torch.as_tensor(w, dtype=torch.float32), persistent=False)
+
+    def export_meta(self) -> dict:
+        n = self.net
+        return {"config": asdict(self.cfg), "n_skills": n.n_skills, "n_parts": n.n_parts, "n_contacts": n.n_contacts,
+                "normalizers": {k: v.state_dict() for k, v in self.normalizers.items()}}
+
+    @classmethod
+    def from_meta(cls, meta: dict) -> "QueryCentricEncoder":
+        cfg = from_dict(EncoderConfig, meta["config"])
+        nz = {k: Normalizer.from_state_dict(v) for k, v in meta["normalizers"].items()}
+        return cls(cfg, meta["n_skills"], meta["n_parts"], meta["n_contacts"], nz)
+
+    def check_query(self, query: torch.Tensor) -> None:
+        n = self.net
+        if query.dim() != 2 or query.shape[1] != 3:
+            raise ValueError(f"query must be (B, 3) [skill, part, contact], got shape {tuple(query.shape)}")
+        if (query[:, 0] < 0).any() or (query[:, 0] >= n.n_skills).any():
+            raise ValueError(f"skill id out of range 0..{n.n_skills - 1}: {query[:, 0].tolist()}")
+        if (query[:, 1] < 0).any() or (query[:, 1] >= n.n_parts).any():
+            raise ValueError(f"part id out of range 0..{n.n_parts - 1} for this furniture: {query[:, 1].tolist()}")
+        if (query[:, 2] < -1).any() or (query[:, 2] >= n.n_contacts).any():
+            raise ValueError(f"contact id out of range -1..{n.n_contacts - 1} for this furniture: {query[:, 2].tolist()}")
+
+    def _net(self, points: torch.Tensor, ee: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must be (B, N, 3), got shape {tuple(points.shape)}")
+        if ee.shape != (points.shape[0], EE_DIM):
+            raise ValueError(f"ee state must be ({points.shape[0]}, {EE_DIM}), got shape {tuple(ee.shape)}")
+        self.check_query(query)
+        nz = self.normalizers
+        return self.net(nz["points"].normalize(points), nz["ee"].normalize(ee), query.long())
+
+    def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        pred = self._net(batch["points"], batch["ee"], batch["query"])
+        target = self.normalizers["target"].normalize(
+            torch.cat([batch["part_pos"], batch["part_rot"], batch["contact_pos"]], dim=-1))
+        err = (pred - target) ** 2 * self.loss_weights
+        err[:, -3:] = err[:, -3:] * batch["contact_mask"][:, None]
+        loss = err.sum(-1).mean()
+        with torch.no_grad():
+            out = self.split(self.normalizers["target"].unnormalize(pred))
+            pos_mm = (out["part_pos"] - batch["part_pos"]).norm(dim=-1).mean() * 1000
+            m = batch["contact_mask"]
+            c_mm = ((out["contact_pos"] - batch["contact_pos"]).norm(dim=-1) * m).sum() / m.sum().clamp_min(1) * 1000
+        return loss, {"loss": loss.item(), "part_pos_mm": float(pos_mm), "contact_pos_mm": float(c_mm)}
+
+    def split(self, y: torch.Tensor) -> dict[str, torch.Tensor]:
+        r = self.rot_dim
+        return {"part_pos": y[:, :3], "part_rot": y[:, 3:3 + r], "contact_pos": y[:, 3 + r:]}
+
+    @torch.no_grad()
+    def estimate(self, points: torch.Tensor, ee: torch.Tensor, query: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Estimated ``part_pos (B, 3)`` m, ``part_rot (B, rot_dim)``, ``contact_pos (B, 3)`` m."""
+        return self.split(self.normalizers["target"].unnormalize(self._net(points, ee, query)))

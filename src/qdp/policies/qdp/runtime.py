@@ -1,0 +1,283 @@
+"""The QDP low level as a policy: query + observation -> actions, with terminal checks.
+
+Every control step the runtime estimates the queried states ``s_i``, ``s_j`` (the encoder on the
+scene cloud and the end-effector state — or the simulator's true states for QDP-A), appends
+``[s_i, s_j, s_e]`` to a short history, and when its action queue is empty asks the query's skill
+decoder for a chunk, of which it queues the ``n_action_steps`` (8) actions that follow the last
+observation. A new query clears the history and the queue. Terminal checks judge each skill from
+the *estimated* states and the end-effector state (:class:`TerminalConfig`); a per-skill time-out
+ends a skill that never finishes.
+
+Several environments are served at once by :meth:`QdpPolicy.act_batch`: the encoder runs on all
+clouds in one batch, and the decoders sample the chunks that are due, one batch per skill.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from qdp.assembly.furniture import FurnitureSpec, get_furniture
+from qdp.assembly.skills import Query, Skill
+from qdp.policies.qdp.decoder import SkillDecoder
+from qdp.policies.qdp.encoder import QueryCentricEncoder
+from qdp.policies.qdp.states import condition_vector, ee_state, folded_heading, queried_targets
+from qdp.assembly.transforms import quat_to_mat
+
+
+@dataclass(frozen=True)
+class TerminalConfig:
+    """Thresholds of the terminal checks, on estimated states (m, rad).
+
+    They follow where the scripted expert ends each skill in the demonstrations (one_leg, Medium):
+    stabilize ends with the tabletop in the corner and the hand 0.20 m above it; grasp with the
+    leg held (opening 0.032 m) and lifted ~0.15 m; insert with the leg 0.051 m above the hole, the
+    gripper open and the hand 0.055 m above the leg's origin; screw with the leg seated (0.031–0.036
+    m above the hole), the gripper open and the hand lifted off.
+    """
+
+    stabilize_pos: float = 0.010
+    stabilize_yaw: float = np.deg2rad(5.0)
+    stabilize_clearance: float = 0.18
+    grasp_width: tuple[float, float] = (0.010, 0.070)
+    grasp_lift: float = 0.05
+    grasp_xy: float = 0.015
+    open_width: float = 0.070
+    insert_xy: float = 0.006
+    insert_height: float = 0.056
+    insert_clearance: float = 0.045
+    screw_height: float = 0.037
+    screw_clearance: float = 0.055
+    timeouts: dict = field(default_factory=lambda: {Skill.STABILIZE: 300, Skill.GRASP: 150, Skill.INSERT: 150,
+                                                    Skill.SCREW: 450})
+
+
+class _Slot:
+    """Per-environment state: the current query, the history of conditions, the action queue."""
+
+    def __init__(self, n_obs: int):
+        self.query: Query | None = None
+        self.hist: deque = deque(maxlen=n_obs)
+        self.queue: deque = deque()
+        self.steps = 0
+        self.rest_z: float | None = None
+        self.last: dict | None = None
+
+
+class QdpPolicy:
+    """QDP's low level (Policy protocol: ``reset``, ``act``, ``done``; plus ``act_batch``).
+
+    Args:
+        furniture: the task's furniture (spec or name).
+        decoders: ``{skill: SkillDecoder}`` (all four for a whole task).
+        encoder: the query-centric encoder, or None to condition on the true states (QDP-A).
+        cloud_source: makes the cloud the encoder sees from an observation (default: a
+            ``SyntheticCloud`` of the encoder's point count).
+        terminal: thresholds of the terminal checks.
+        seed: seed of the diffusion sampling noise.
+        n_envs: number of environments served by :meth:`act_batch`.
+    """
+
+    def __init__(self, furniture: FurnitureSpec | str, decoders: dict, encoder: QueryCentricEncoder | None = None,
+                 cloud_source=None, terminal: TerminalConfig = TerminalConfig(), seed: int = 0, n_envs: int = 1,
+                 device: str = "cpu", inference_steps: int | None = None):
+        self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
+        self.decoders = {Skill.parse(k): v.eval().to(device) for k, v in decoders.items()}
+        if not self.decoders:
+            raise ValueError("QdpPolicy needs at least one skill decoder")
+        rots = {d.cfg.rotation for d in self.decoders.values()}
+        n_obs = {d.cfg.n_obs_steps for d in self.decoders.values()}
+        if len(rots) != 1 or len(n_obs) != 1:
+            raise ValueError(f"decoders disagree on rotation form {rots} or observation steps {n_obs}")
+        self.rotation, self.n_obs = rots.pop(), n_obs.pop()
+        self.encoder = encoder.eval().to(device) if encoder is not None else None
+        if self.encoder is not None:
+            if self.encoder.cfg.rotation != self.rotation:
+                raise ValueError(f"encoder rotation form {self.encoder.cfg.rotation!r} != decoders' {self.rotation!r}")
+            n = self.encoder.net
+            if (n.n_parts, n.n_contacts) != (self.spec.n_parts, self.spec.n_contacts):
+                raise ValueError(f"encoder was trained for {n.n_parts} parts / {n.n_contacts} contacts, "
+                                 f"{self.spec.name} has {self.spec.n_parts} / {self.spec.n_contacts}")
+            if cloud_source is None:
+                from qdp.perception.synthetic import SyntheticCloud
+
+                cloud_source = SyntheticCloud(self.spec, n_points=self.encoder.cfg.n_points, seed=seed)
+        self.cloud_source = cloud_source
+        self.terminal = terminal
+        self.device = torch.device(device)
+        self.inference_steps = inference_steps
+        self.seed = seed
+        self.n_envs = n_envs
+        self.reset(seed)
+
+    @property
+    def uses_true_states(self) -> bool:
+        return self.encoder is None
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.seed = seed
+        self.gen = torch.Generator().manual_seed(int(self.seed))
+        self.slots = [_Slot(self.n_obs) for _ in range(self.n_envs)]
+
+    def reset_env(self, env: int, seed: int | None = None) -> None:
+        """Forget environment ``env``'s query, history and queue (a new episode there)."""
+        self.slots[env] = _Slot(self.n_obs)
+        if seed is not None and self.n_envs == 1:
+            self.gen = torch.Generator().manual_seed(int(seed))
+
+    # ----------------------------------------------------------------- states
+    def _check_query(self, q: Query) -> None:
+        s = Skill(q.skill)
+        if s not in self.decoders:
+            raise ValueError(f"no decoder for skill {s.name.lower()}; loaded: {[k.name.lower() for k in self.decoders]}")
+        if not 0 <= q.part < self.spec.n_parts:
+            raise ValueError(f"query part {q.part} does not exist in {self.spec.name} (0..{self.spec.n_parts - 1})")
+        if not -1 <= q.contact < self.spec.n_contacts:
+            raise ValueError(f"query contact {q.contact} does not exist in {self.spec.name} "
+                             f"(0..{self.spec.n_contacts - 1}, or -1 for none)")
+
+    def _check_obs(self, obs: dict) -> None:
+        try:
+            parts, r = np.asarray(obs["parts"]), obs["robot"]
+            ok = parts.shape == (self.spec.n_parts, 7) and np.shape(r["ee_pos"]) == (3,) and np.shape(r["ee_quat"]) == (4,)
+            ok = ok and np.size(r["gripper_width"]) == 1
+            if self.uses_true_states:
+                ok = ok and np.shape(obs["contacts"]) == (self.spec.n_contacts, 7)
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"observation lacks {e}: expected an AssemblyEnv observation") from None
+        if not ok:
+            raise ValueError(f"observation of the wrong shape for {self.spec.name}: parts {np.shape(obs['parts'])}, "
+                             f"expected ({self.spec.n_parts}, 7); ee_pos (3,), ee_quat (4,), gripper_width (1,)")
+
+    def estimate(self, obs_list: list[dict], queries: list[Query]) -> list[dict]:
+        """Queried states per environment: ``part_pos (3,)``, ``part_rot (rot_dim,)``,
+        ``contact_pos (3,)`` and ``ee (10,)`` (numpy)."""
+        ee = np.stack([ee_state(o["robot"]["ee_pos"], o["robot"]["ee_quat"], np.asarray(o["robot"]["gripper_width"]).reshape(1))
+                       for o in obs_list])
+        qa = np.stack([q.as_array() for q in queries])
+        if self.uses_true_states:
+            tg = queried_targets(self.spec, qa, np.stack([o["parts"] for o in obs_list]),
+                                 np.stack([o["contacts"] for o in obs_list]), self.rotation)
+            est = {k: tg[k] for k in ("part_pos", "part_rot", "contact_pos")}
+            est["contact_pos"] = np.where((qa[:, 2] >= 0)[:, None], est["contact_pos"], 0.0)
+        else:
+            pts = np.stack([np.asarray(self.cloud_source.cloud(_clip_width(o)).points, dtype=np.float32) for o in obs_list])
+            out = self.encoder.estimate(torch.from_numpy(pts).to(self.device),
+                                        torch.as_tensor(ee, dtype=torch.float32, device=self.device),
+                                        torch.as_tensor(qa, device=self.device))
+            est = {k: v.cpu().numpy().astype(np.float64) for k, v in out.items()}
+            est["contact_pos"] = np.where((qa[:, 2] >= 0)[:, None], est["contact_pos"], 0.0)
+        return [{"part_pos": est["part_pos"][b], "part_rot": est["part_rot"][b], "contact_pos": est["contact_pos"][b],
+                 "ee": ee[b]} for b in range(len(obs_list))]
+
+    # ---------------------------------------------------------------- acting
+    def _begin(self, slot: _Slot, q: Query) -> None:
+        if slot.query != q:
+            self._check_query(q)
+            slot.query = q
+            slot.hist.clear()
+            slot.queue.clear()
+            slot.steps = 0
+            slot.rest_z = None
+
+    def act_batch(self, obs_list: list[dict], queries: list[Query], envs: list[int] | None = None) -> np.ndarray:
+        """Actions ``(B, 10)`` for the environments ``envs`` (default ``0..B-1``)."""
+        envs = list(range(len(obs_list))) if envs is None else list(envs)
+        if len(envs) != len(obs_list) or len(queries) != len(obs_list):
+            raise ValueError("act_batch: obs_list, queries and envs must have the same length")
+        for o in obs_list:
+            self._check_obs(o)
+        for e, q in zip(envs, queries):
+            self._begin(self.slots[e], q)
+        ests = self.estimate(obs_list, queries)
+        due: dict[Skill, list[int]] = {}
+        for b, (e, est) in enumerate(zip(envs, ests)):
+            s = self.slots[e]
+            if s.rest_z is None:
+                s.rest_z = float(est["part_pos"][2])
+            s.last = est
+            s.hist.append(condition_vector(est["part_pos"], est["part_rot"], est["contact_pos"], est["ee"]))
+            while len(s.hist) < self.n_obs:
+                s.hist.appendleft(s.hist[0])
+            if not s.queue:
+                due.setdefault(Skill(s.query.skill), []).append(b)
+        for skill, bs in due.items():
+            dec = self.decoders[skill]
+            cond = torch.as_tensor(np.stack([np.stack(self.slots[envs[b]].hist) for b in bs]), dtype=torch.float32,
+                                   device=self.device)
+            chunk = dec.sample(cond, generator=self.gen, steps=self.inference_steps).cpu().numpy()
+            start = self.n_obs - 1
+            for b, c in zip(bs, chunk):
+                self.slots[envs[b]].queue.extend(c[start:start + dec.cfg.n_action_steps])
+        out = np.empty((len(envs), 10), dtype=np.float64)
+        for b, e in enumerate(envs):
+            s = self.slots[e]
+            out[b] = s.queue.popleft()
+            s.steps += 1
+        return out
+
+    def act(self, obs: dict, query: Query) -> np.ndarray:
+        return self.act_batch([obs], [query], [0])[0]
+
+    # -------------------------------------------------------------- terminal
+    def done(self, obs: dict, query: Query, env: int = 0) -> bool:
+        """Terminal check of ``query`` for environment ``env`` from the latest estimates."""
+        s = self.slots[env]
+        if s.query != query or s.last is None:
+            return False
+        t = self.terminal
+        if s.steps >= t.timeouts.get(Skill(query.skill), 10**9):
+            return True
+        est = s.last
+        ee = est["ee"]
+        width = float(ee[9])
+        P, C = est["part_pos"], est["contact_pos"]
+        sk = Skill(query.skill)
+        if sk == Skill.STABILIZE:
+            tq = np.asarray(obs["stabilize_target"], dtype=np.float64)  # (7,) position, wxyz quaternion
+            tgt = np.eye(4)
+            tgt[:3, :3], tgt[:3, 3] = quat_to_mat(tq[3:7]), tq[:3]
+            if np.hypot(*(P[:2] - tgt[:2, 3])) > t.stabilize_pos:
+                return False
+            if self.rotation == "rotinv":
+                want = folded_heading(tgt[:3, :3], self.spec.parts[query.part].symmetry)
+                sym = self.spec.parts[query.part].symmetry
+                d = np.arctan2(want[1] * est["part_rot"][0] - want[0] * est["part_rot"][1],
+                               want[0] * est["part_rot"][0] + want[1] * est["part_rot"][1]) / sym
+            else:
+                R = quat_to_mat(est["part_rot"])
+                sym = 2 * np.pi / self.spec.parts[query.part].symmetry
+                d = (np.arctan2(R[1, 0], R[0, 0]) - np.arctan2(tgt[1, 0], tgt[0, 0]) + sym / 2) % sym - sym / 2
+            return abs(d) <= t.stabilize_yaw and ee[2] - P[2] >= t.stabilize_clearance
+        if sk == Skill.GRASP:
+            lifted = P[2] - (s.rest_z if s.rest_z is not None else P[2]) >= t.grasp_lift
+            held = t.grasp_width[0] <= width <= t.grasp_width[1]
+            return bool(held and lifted and np.hypot(*(ee[:2] - P[:2])) <= t.grasp_xy)
+        if sk == Skill.INSERT:
+            d = P - C
+            return bool(np.hypot(d[0], d[1]) <= t.insert_xy and d[2] <= t.insert_height
+                        and width >= t.open_width and ee[2] - P[2] >= t.insert_clearance)
+        d = P - C
+        return bool(d[2] <= t.screw_height and width >= t.open_width and ee[2] - P[2] >= t.screw_clearance)
+
+
+def _clip_width(obs: dict) -> dict:
+    """The simulated fingers can close a fraction of a millimetre past zero: clip the opening."""
+    w = float(np.asarray(obs["robot"]["gripper_width"]).reshape(-1)[0])
+    if w >= 0:
+        return obs
+    return {**obs, "robot": {**obs["robot"], "gripper_width": np.array([0.0])}}
+
+
+def load_qdp(furniture: FurnitureSpec | str, decoder_dirs: dict, encoder_dir: str | Path | None = None, **kw) -> QdpPolicy:
+    """Build a :class:`QdpPolicy` from exported model folders (``{skill: path}``, encoder path or None)."""
+    from qdp.policies.qdp.io import load_model
+
+    decs = {Skill.parse(k): load_model(p, SkillDecoder.kind) for k, p in decoder_dirs.items()}
+    enc = load_model(encoder_dir, QueryCentricEncoder.kind) if encoder_dir is not None else None
+    return QdpPolicy(furniture, decs, enc, **kw)

@@ -1,0 +1,264 @@
+"""QDP's low level: models, the training loop, checkpoints and the skill runtime in the simulator."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from qdp.assembly.skills import NO_CONTACT, Query, Skill
+from qdp.models import EMA, ConditionalUnet1D, Normalizer, PointNet
+from qdp.policies.qdp.config import get_preset, override
+from qdp.policies.qdp.io import load_model
+from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig, load_qdp
+from qdp.policies.qdp.states import leg_swing, part_rotation
+from qdp.training.checkpoint import CheckpointError
+
+TINY = get_preset("tiny")
+REFERENCE = Path(__file__).parent / "data" / "qdp_reference.json"
+
+
+# ------------------------------------------------------------------------ blocks
+def test_pointnet_is_invariant_to_point_order_and_gives_the_feature_size():
+    torch.manual_seed(0)
+    net = PointNet(3, (16, 32), 24).eval()
+    x = torch.randn(2, 50, 3)
+    y = net(x)
+    assert y.shape == (2, 24)
+    assert torch.allclose(net(x[:, torch.randperm(50)]), y, atol=1e-6)
+
+
+def test_unet_keeps_the_chunk_shape_and_uses_the_condition():
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(10, 12, 16, (16, 32, 64), n_groups=4).eval()
+    x, c = torch.randn(3, 16, 10), torch.randn(3, 12)
+    y = net(x, torch.tensor([1, 5, 9]), c)
+    assert y.shape == x.shape
+    assert not torch.allclose(net(x, torch.tensor([1, 5, 9]), c + 1.0), y)
+    with pytest.raises(ValueError, match="divisible"):
+        net(torch.randn(1, 10, 10), 0, torch.randn(1, 12))
+    with pytest.raises(ValueError, match="global_cond"):
+        net(x, 0, torch.randn(3, 5))
+
+
+def test_normalizer_round_trip_and_constant_features():
+    x = np.array([[0.0, 5.0, 1.0], [2.0, 5.0, 3.0]])
+    n = Normalizer.fit(x)
+    t = torch.tensor(x, dtype=torch.float32)
+    y = n.normalize(t)
+    assert torch.allclose(y[:, 0], torch.tensor([-1.0, 1.0])) and torch.all(y[:, 1] == 0)
+    assert torch.allclose(n.unnormalize(y), t, atol=1e-6)
+    assert torch.allclose(Normalizer.from_state_dict(n.state_dict()).normalize(t), y)
+    with pytest.raises(ValueError, match="size 3"):
+        n.normalize(torch.zeros(2, 4))
+
+
+def test_ema_warms_up_then_averages():
+    m = torch.nn.Linear(2, 1)
+    e = EMA(m)
+    assert e.decay() == 0.0  # first update copies the weights
+    e.step = 10_000
+    assert 0.99 < e.decay() <= 0.9999
+
+
+def test_rotation_invariant_form_ignores_turns_about_the_part_axis():
+    from qdp.assembly.furniture import get_furniture
+    from qdp.assembly.transforms import axis_angle_to_quat, mat_to_quat, quat_to_mat
+
+    spec = get_furniture("square_table")
+    leg, top = spec.part_id("leg1"), spec.part_id(spec.base)
+    tilt = axis_angle_to_quat(np.array([1.0, 0, 0]), 0.2)
+    R0 = quat_to_mat(tilt)
+    twist = quat_to_mat(axis_angle_to_quat(np.array([0, 1.0, 0]), 0.7))  # about the part's own y axis
+    a = part_rotation(spec, np.array(leg), mat_to_quat(R0))
+    b = part_rotation(spec, np.array(leg), mat_to_quat(R0 @ twist))
+    assert np.allclose(a, b, atol=1e-9)
+    # a standing leg (y up) has zero swing; tilting it by 0.2 rad about x gives |swing| = 0.2
+    up = mat_to_quat(np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]))
+    assert np.allclose(part_rotation(spec, np.array(leg), up), 0.0, atol=1e-9)
+    assert np.isclose(np.linalg.norm(leg_swing(quat_to_mat(axis_angle_to_quat(np.array([1.0, 0, 0]), 0.2)
+                                                           ) @ quat_to_mat(up))), 0.2)
+    # the tabletop: a quarter turn in the table plane looks the same, an eighth does not
+    yaw = lambda t: mat_to_quat(quat_to_mat(axis_angle_to_quat(np.array([0, 0, 1.0]), t)) @ quat_to_mat(up))
+    f = lambda t: part_rotation(spec, np.array(top), yaw(t))
+    assert np.allclose(f(0.3), f(0.3 + np.pi / 2), atol=1e-9)
+    assert not np.allclose(f(0.3), f(0.3 + np.pi / 4), atol=1e-3)
+
+
+# ----------------------------------------------------------------- training
+@pytest.fixture(scope="module")
+def tiny_policy(small_store, tmp_path_factory):
+    """Encoder and four decoders of the tiny preset, two optimiser steps each."""
+    from qdp.policies.qdp.train import train_decoder, train_encoder
+
+    root = tmp_path_factory.mktemp("policy")
+    results = {"encoder": train_encoder(small_store, root / "encoder", TINY.encoder, TINY.encoder_train,
+                                        progress=False)}
+    for s in ("stabilize", "grasp", "insert", "screw"):
+        results[s] = train_decoder(small_store, s, root / f"decoder_{s}", TINY.decoder, TINY.decoder_train,
+                                   progress=False)
+    return root, results
+
+
+def test_two_step_training_writes_metrics_checkpoints_and_an_exported_model(tiny_policy):
+    root, results = tiny_policy
+    for name, res in results.items():
+        run = root / ("encoder" if name == "encoder" else f"decoder_{name}")
+        assert res.steps == 2 and np.isfinite(res.final_train["loss"]) and "loss" in res.final_val
+        lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        assert {x["split"] for x in lines} == {"train", "val"}
+        assert (run / "checkpoints" / "latest.txt").read_text() == "step_0000002"
+        for f in ("model.safetensors", "ema.safetensors", "optim.safetensors", "meta.json"):
+            assert (run / "checkpoints" / "step_0000002" / f).is_file()
+        assert (run / "model" / "model.safetensors").is_file()
+
+
+def test_save_load_round_trip_reproduces_outputs_exactly(tiny_policy):
+    root, _ = tiny_policy
+    enc = load_model(root / "encoder")
+    enc2 = load_model(root / "encoder" / "model")
+    g = torch.Generator().manual_seed(0)
+    pts, ee = torch.rand(2, TINY.encoder.n_points, 3, generator=g), torch.rand(2, 10, generator=g)
+    q = torch.tensor([[2, 1, 0], [1, 0, -1]])
+    a, b = enc.estimate(pts, ee, q), enc2.estimate(pts, ee, q)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    dec, dec2 = load_model(root / "decoder_insert"), load_model(root / "decoder_insert")
+    cond = torch.rand(2, dec.cfg.n_obs_steps, dec.cond_dim, generator=g)
+    x = dec.sample(cond, generator=torch.Generator().manual_seed(3))
+    y = dec2.sample(cond, generator=torch.Generator().manual_seed(3))
+    assert x.shape == (2, dec.cfg.horizon, 10) and torch.equal(x, y)
+
+
+def _reference_outputs():
+    """Outputs of freshly seeded tiny models on fixed inputs (guards silent numerical changes)."""
+    from qdp.policies.qdp.decoder import SkillDecoder, cond_dim
+    from qdp.policies.qdp.encoder import QueryCentricEncoder
+
+    torch.manual_seed(1234)
+    ones = lambda n: Normalizer(-np.ones(n), np.ones(n))
+    enc = QueryCentricEncoder(TINY.encoder, 4, 5, 4, {"points": ones(3), "ee": ones(10), "target": ones(8)}).eval()
+    cd = cond_dim(TINY.decoder)
+    dec = SkillDecoder(TINY.decoder, 2, {"cond": ones(cd), "action": ones(10)}).eval()
+    g = torch.Generator().manual_seed(7)
+    pts, ee = torch.rand(1, 16, 3, generator=g), torch.rand(1, 10, generator=g)
+    e = enc.estimate(pts, ee, torch.tensor([[2, 1, 0]]))
+    a = dec.sample(torch.rand(1, TINY.decoder.n_obs_steps, cd, generator=g), generator=torch.Generator().manual_seed(5))
+    return {"encoder": torch.cat([e["part_pos"], e["part_rot"], e["contact_pos"]], -1)[0].tolist(),
+            "decoder_first_action": a[0, 0].tolist()}
+
+
+def test_outputs_match_the_stored_reference():
+    out = _reference_outputs()
+    if not REFERENCE.is_file():  # pragma: no cover - written once, then committed
+        REFERENCE.parent.mkdir(parents=True, exist_ok=True)
+        REFERENCE.write_text(json.dumps(out, indent=1))
+        pytest.skip("reference written; commit tests/data/qdp_reference.json")
+    ref = json.loads(REFERENCE.read_text())
+    for k in ref:
+        assert np.allclose(out[k], ref[k], rtol=1e-4, atol=1e-5), k
+
+
+def test_resume_continues_from_the_latest_checkpoint_and_refuses_another_config(small_store, tmp_path):
+    from qdp.policies.qdp.train import train_decoder
+
+    run = tmp_path / "dec"
+    tc = override(TINY.decoder_train, steps=2, checkpoint_every=1)
+    train_decoder(small_store, "grasp", run, TINY.decoder, tc, progress=False)
+    res = train_decoder(small_store, "grasp", run, TINY.decoder, override(tc, steps=4), progress=False)
+    assert res.resumed_from == 2 and res.steps == 4
+    assert (run / "checkpoints" / "latest.txt").read_text() == "step_0000004"
+    with pytest.raises(CheckpointError, match="another configuration"):
+        train_decoder(small_store, "grasp", run, TINY.decoder, override(tc, lr=0.5, steps=5), progress=False)
+
+
+# --------------------------------------------------------------- bad input
+def test_bad_checkpoints_give_clear_errors(tiny_policy, tmp_path):
+    root, _ = tiny_policy
+    with pytest.raises(CheckpointError, match="expected a 'qdp-decoder'"):
+        load_model(root / "encoder", kind="qdp-decoder")
+    with pytest.raises(CheckpointError, match="no meta.json"):
+        load_model(tmp_path)
+    bad = tmp_path / "trunc"
+    shutil.copytree(root / "decoder_insert" / "model", bad)
+    data = (bad / "model.safetensors").read_bytes()
+    (bad / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        load_model(bad)
+    shutil.rmtree(bad)
+    shutil.copytree(root / "decoder_insert" / "model", bad)
+    meta = json.loads((bad / "meta.json").read_text())
+    (bad / "meta.json").write_text(json.dumps({**meta, "schema_version": 99}))
+    with pytest.raises(CheckpointError, match="schema 99"):
+        load_model(bad)
+    (bad / "meta.json").write_text(json.dumps({**meta, "config": {**meta["config"], "down_dims": [8, 16]}}))
+    with pytest.raises(CheckpointError, match="does not match"):
+        load_model(bad)
+    (bad / "meta.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_model(bad)
+
+
+def test_bad_queries_and_observations_are_refused(tiny_policy, one_leg_env):
+    root, _ = tiny_policy
+    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
+    pol = load_qdp("one_leg", dec, root / "encoder")
+    obs, _ = one_leg_env.reset(seed=0)
+    with pytest.raises(ValueError, match="part 7 does not exist"):
+        pol.act(obs, Query(Skill.GRASP, 7, NO_CONTACT))
+    with pytest.raises(ValueError, match="contact 9 does not exist"):
+        pol.act(obs, Query(Skill.INSERT, 1, 9))
+    with pytest.raises(ValueError, match="wrong shape"):
+        pol.act({**obs, "parts": obs["parts"][:1]}, Query(Skill.GRASP, 1, NO_CONTACT))
+    with pytest.raises(ValueError, match="lacks"):
+        pol.act({"robot": obs["robot"]}, Query(Skill.GRASP, 1, NO_CONTACT))
+    only_grasp = load_qdp("one_leg", {"grasp": dec["grasp"]}, root / "encoder")
+    with pytest.raises(ValueError, match="no decoder for skill insert"):
+        only_grasp.act(obs, Query(Skill.INSERT, 1, 0))
+
+
+# ------------------------------------------------------------------ runtime
+def test_runtime_executes_chunks_of_eight_and_times_out(tiny_policy, one_leg_env):
+    root, _ = tiny_policy
+    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
+    term = TerminalConfig(timeouts={Skill.STABILIZE: 10, Skill.GRASP: 10, Skill.INSERT: 10, Skill.SCREW: 10})
+    pol = load_qdp("one_leg", dec, root / "encoder", terminal=term)
+    calls = []
+    d = pol.decoders[Skill.STABILIZE]
+    orig = d.sample
+    d.sample = lambda *a, **k: calls.append(1) or orig(*a, **k)
+    obs, _ = one_leg_env.reset(seed=0)
+    q = Query(Skill.STABILIZE, one_leg_env.furniture.part_id(one_leg_env.furniture.base), NO_CONTACT)
+    steps = 0
+    while not pol.done(obs, q):
+        a = pol.act(obs, q)
+        assert a.shape == (10,) and np.all(np.isfinite(a))
+        obs, *_ = one_leg_env.step(a)
+        steps += 1
+    assert steps == 10 and len(calls) == 2  # chunks at steps 0 and 8; the time-out ends the skill
+
+
+def test_terminal_check_on_true_states_agrees_with_the_expert(tiny_policy, one_leg_env):
+    """After the scripted expert stabilizes and grasps, QDP-A's terminal checks say done."""
+    from qdp.expert.policy import ExpertPolicy, task_queries
+
+    root, _ = tiny_policy
+    spec = one_leg_env.furniture
+    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
+    pol = load_qdp("one_leg", dec, None)
+    obs, _ = one_leg_env.reset(seed=1)
+    hole = 0
+    queries = task_queries(spec, [(spec.part_id(spec.targets[0]), hole)])
+    expert = ExpertPolicy(spec, seed=1)
+    for q in queries[:2]:
+        assert not pol.done(obs, q)
+        pol.act(obs, q)  # QDP-A sees the state at the skill's start
+        for _ in range(400):
+            if expert.done(obs, q):
+                break
+            obs, *_ = one_leg_env.step(expert.act(obs, q))
+        assert expert.done(obs, q)
+        pol.estimate([obs], [q])
+        pol.slots[0].last = pol.estimate([obs], [q])[0]
+        assert pol.done(obs, q), q
