@@ -1,0 +1,87 @@
+"""Clouds from the simulator's depth cameras, through the real rig's pipeline.
+
+This is how a sim-to-real gap is measured in simulation: train on synthetic clouds
+(:mod:`qdp.perception.synthetic`), test on rendered ones. The static cameras of the scene
+(``front``, ``rear``, ``left``, ``right``, the four views of the paper's rig) are rendered
+(depth and segmentation), turned into :class:`~qdp.perception.fusion.RGBDFrame` s with their
+OpenCV calibration and passed to :func:`qdp.perception.realrig.preprocess`; labels come from
+the segmentation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qdp.perception.fusion import RGBDFrame
+from qdp.perception.realrig import PipelineConfig, preprocess
+from qdp.perception.types import PointCloud
+
+STATIC_CAMERAS = ("front", "rear", "left", "right")
+
+
+def simulation_pipeline(n_points: int = 4096, remove_plane: bool = False, **overrides) -> PipelineConfig:
+    """Pipeline settings for simulated cameras: the scene box of
+    :func:`qdp.perception.synthetic.scene_box`, 5 mm voxels, no ground-plane removal by
+    default (the synthetic clouds keep the table), outlier removal, FPS to ``n_points``."""
+    from qdp.perception.realrig import PlaneConfig
+    from qdp.perception.synthetic import scene_box
+
+    lo, hi = scene_box()
+    kw = dict(crop_min=tuple(lo), crop_max=tuple(hi), n_points=n_points, plane=PlaneConfig(remove=remove_plane))
+    kw.update(overrides)
+    return PipelineConfig(**kw)
+
+
+def frames_from_env(env, cameras=STATIC_CAMERAS, rgb: bool = False) -> list[RGBDFrame]:
+    """Render ``cameras`` of the env's *current* state as calibrated frames (depth in m)."""
+    e = getattr(env, "unwrapped", env)
+    frames = []
+    for name in cameras:
+        fr = e.render_camera(name, rgb=rgb)
+        frames.append(RGBDFrame(depth=fr.depth, intrinsics=fr.intrinsics, cam_to_world=fr.cam_to_world,
+                                rgb=fr.rgb if rgb else None, segmentation=fr.segmentation, name=name))
+    return frames
+
+
+class RenderedCloud:
+    """A :class:`~qdp.perception.types.CloudSource` that renders the env's cameras.
+
+    Args:
+        env: an :class:`qdp.sim.env.AssemblyEnv` (or a gymnasium wrapper of one).
+        cameras: camera names to fuse.
+        n_points: output points.
+        config: pipeline settings (default :func:`simulation_pipeline`).
+        remove_plane: with the default config, also remove the table plane (as on the real rig).
+    """
+
+    def __init__(self, env, cameras=STATIC_CAMERAS, n_points: int = 4096,
+                 config: PipelineConfig | None = None, remove_plane: bool = False):
+        self.env = env
+        self.cameras = tuple(cameras)
+        if not self.cameras:
+            raise ValueError("RenderedCloud needs at least one camera")
+        names = getattr(env, "unwrapped", env).sim.model
+        known = [names.camera(i).name for i in range(names.ncam)]
+        bad = [c for c in self.cameras if c not in known]
+        if bad:
+            raise ValueError(f"unknown cameras {bad}; this scene has {known}")
+        self.config = config or simulation_pipeline(n_points, remove_plane)
+        self.n_points = int(n_points)
+        self.last_stats: dict = {}
+
+    def cloud(self, obs: dict | None = None) -> PointCloud:
+        """Cloud of the env's current state (``obs`` is the latest observation of that env;
+        the scene is rendered from the simulator, not read from ``obs``)."""
+        frames = frames_from_env(self.env, self.cameras)
+        cloud, self.last_stats = preprocess(frames, self.config, self.n_points, return_stats=True)
+        return cloud
+
+
+def labels_of_points(points: np.ndarray, reference: PointCloud) -> np.ndarray:
+    """Label of each of ``points (N, 3)`` by its nearest neighbour in ``reference``."""
+    import torch
+
+    a = torch.as_tensor(points, dtype=torch.float32)
+    b = torch.as_tensor(reference.points)
+    idx = torch.cat([torch.cdist(a[s:s + 4096], b).argmin(1) for s in range(0, len(a), 4096)])
+    return reference.labels[idx.numpy()]
