@@ -109,8 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="outputs/render")
     r.set_defaults(func=_cmd_render)
 
+    from qdp.cli import pointcloud as _pointcloud
     from qdp.cli import train as _train
 
+    _pointcloud.register(sub)
     _train.register(sub)
     return p
 

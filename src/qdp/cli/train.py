@@ -48,6 +48,21 @@ def _cmd_decoder(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_baseline(args: argparse.Namespace) -> int:
+    from qdp.policies.baselines import presets, train_baseline
+    from qdp.policies.qdp.config import override
+
+    try:
+        cfg, tcfg = presets(args.model)[args.preset]
+    except KeyError:
+        raise ValueError(f"unknown preset {args.preset!r} for {args.model}; choose one of {sorted(presets(args.model))}") from None
+    cfg = override(cfg, n_points=args.points)
+    res = train_baseline(args.model, args.store, Path(args.out) / args.model, cfg, override(tcfg, **_overrides(args)),
+                         resume=not args.no_resume, progress=not args.quiet)
+    print(json.dumps(res.__dict__, indent=1))
+    return 0
+
+
 def register(sub) -> None:
     t = sub.add_parser("train", help="train QDP's encoder or skill decoders from a demonstration store")
     tsub = t.add_subparsers(dest="model", required=True)
@@ -56,7 +71,8 @@ def register(sub) -> None:
         q.add_argument("--store", required=True, help="demonstration store (qdp collect)")
         q.add_argument("--out", default="runs/qdp", help="policy folder (default runs/qdp)")
         q.add_argument("--preset", default="cpu", help="named preset: cpu | paper | tiny")
-        q.add_argument("--rotation", default=None, choices=["rotinv", "quat"], help="rotation form (default: preset's)")
+        if q.prog.split()[-1] in ("encoder", "decoder"):
+            q.add_argument("--rotation", default=None, choices=["rotinv", "quat"], help="rotation form (default: preset's)")
         q.add_argument("--steps", type=int, default=None, help="override the preset's optimiser steps")
         q.add_argument("--batch-size", type=int, default=None)
         q.add_argument("--lr", type=float, default=None)
@@ -64,7 +80,7 @@ def register(sub) -> None:
         q.add_argument("--device", default=None, help="auto (GPU when present) | cpu | cuda | cuda:1")
         q.add_argument("--workers", type=int, default=None, help="data-loader worker processes")
         q.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-        q.add_argument("--no-resume", action="store_true", help="refuse to continue an existing run folder's checkpoints")
+        q.add_argument("--no-resume", action="store_true", help="start from scratch even if the run folder holds checkpoints (they are overwritten)")
         q.add_argument("--quiet", action="store_true")
 
     e = tsub.add_parser("encoder", help="the query-centric encoder (all skills, synthetic clouds)")
@@ -75,3 +91,9 @@ def register(sub) -> None:
     common(d)
     d.add_argument("--skill", default="all", help="stabilize | grasp | insert | screw | all")
     d.set_defaults(func=_cmd_decoder)
+    for kind, text in (("bc", "the BC baseline (cloud + proprioception -> action chunk, regression)"),
+                       ("dp3", "the DP3 baseline (compact point encoder + diffusion decoder)")):
+        b = tsub.add_parser(kind, help=text)
+        common(b)
+        b.add_argument("--points", type=int, default=None, help="points per cloud (default: preset's)")
+        b.set_defaults(func=_cmd_baseline)

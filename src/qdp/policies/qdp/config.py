@@ -16,7 +16,8 @@ from typing import Any
 class EncoderConfig:
     """Query-centric encoder (the paper's Section IV-B, equation 2).
 
-    n_points: points per cloud. pointnet_dims: per-point layer widths; point_feat: projected
+    n_points: points per cloud. table: include the work-table surface in the cloud (off, as in
+    the paper: parts and gripper only; real-rig clouds remove the ground plane). pointnet_dims: per-point layer widths; point_feat: projected
     cloud feature. embed_dim: size of each of the skill / part / contact embeddings. ee_dim:
     width of the end-effector layer. fusion_dims, dropout: the fusion MLP. rotation: ``rotinv``
     (two angles, :mod:`qdp.policies.qdp.states`) or ``quat`` (the w/o rot-inv ablation).
@@ -25,6 +26,7 @@ class EncoderConfig:
     """
 
     n_points: int = 1024
+    table: bool = False
     pointnet_dims: tuple[int, ...] = (64, 128, 256)
     point_feat: int = 256
     embed_dim: int = 32

@@ -103,9 +103,10 @@ class QdpPolicy:
                 raise ValueError(f"encoder was trained for {n.n_parts} parts / {n.n_contacts} contacts, "
                                  f"{self.spec.name} has {self.spec.n_parts} / {self.spec.n_contacts}")
             if cloud_source is None:
-                from qdp.perception.synthetic import SyntheticCloud
+                from qdp.perception import SyntheticCloud
 
-                cloud_source = SyntheticCloud(self.spec, n_points=self.encoder.cfg.n_points, seed=seed)
+                cloud_source = SyntheticCloud(self.spec, n_points=self.encoder.cfg.n_points, table=self.encoder.cfg.table,
+                                              seed=seed)
         self.cloud_source = cloud_source
         self.terminal = terminal
         self.device = torch.device(device)

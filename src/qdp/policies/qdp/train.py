@@ -40,11 +40,11 @@ def _split(store: DemoStore, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, tcfg: TrainConfig, *,
                   resume: bool = True, progress: bool = True) -> TrainResult:
-    from qdp.perception.synthetic import SyntheticCloud
+    from qdp.perception import SyntheticCloud
 
     store = DemoStore(store_path)
     spec = store_furniture(store)
-    comp = SyntheticCloud(spec, n_points=cfg.n_points, seed=tcfg.seed)
+    comp = SyntheticCloud(spec, n_points=cfg.n_points, table=cfg.table, seed=tcfg.seed)
     tr, va = _split(store, tcfg)
     aug = cloud_augment()
     train_ds = EncoderDataset(store, comp, cfg.rotation, tr, cfg.screw_cap, augment=aug, seed=tcfg.seed)

@@ -1,0 +1,42 @@
+"""Training the point-cloud baselines with the one training loop (``qdp train bc|dp3``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from qdp.data.store import DemoStore
+from qdp.policies.cloud_data import CloudChunkDataset
+from qdp.policies.qdp.datasets import store_furniture
+from qdp.policies.qdp.train import _split, cloud_augment
+from qdp.training.loop import TrainResult, train
+
+
+def presets(kind: str) -> dict:
+    if kind == "bc":
+        from qdp.policies.bc.modeling import BC_PRESETS
+
+        return BC_PRESETS
+    if kind == "dp3":
+        from qdp.policies.dp3.modeling import DP3_PRESETS
+
+        return DP3_PRESETS
+    raise ValueError(f"unknown baseline {kind!r}; choose bc or dp3")
+
+
+def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg, *, resume: bool = True,
+                   progress: bool = True) -> TrainResult:
+    from qdp.perception.synthetic import SyntheticCloud
+    from qdp.policies.bc.modeling import BcModel
+    from qdp.policies.dp3.modeling import Dp3Model
+
+    store = DemoStore(store_path)
+    spec = store_furniture(store)
+    comp = SyntheticCloud(spec, n_points=cfg.n_points, table=cfg.table, seed=tcfg.seed)
+    tr, va = _split(store, tcfg)
+    kw = dict(horizon=cfg.horizon, n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps)
+    train_ds = CloudChunkDataset(store, comp, episodes=tr, augment=cloud_augment(), seed=tcfg.seed, **kw)
+    val_ds = CloudChunkDataset(store, comp, episodes=va, seed=tcfg.seed + 1, **kw) if va.any() else None
+    cls = {"bc": BcModel, "dp3": Dp3Model}[kind]
+    model = cls(cfg, train_ds.fit_normalizers(seed=tcfg.seed))
+    meta = {"furniture": spec.name, "store": str(store_path), "store_episodes": store.n_episodes, "cloud": "synthetic"}
+    return train(model, train_ds, val_ds, tcfg, out, resume=resume, progress=progress, extra_meta=meta)

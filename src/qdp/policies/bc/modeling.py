@@ -1,0 +1,107 @@
+"""BC: PointNet on the scene cloud + an MLP on the proprioception (and the skill's one-hot), fused
+by an MLP that regresses the whole normalised action chunk; mean-squared error. The same PointNet
+backbone as QDP's encoder, no query beyond the skill, no diffusion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from qdp.models import Normalizer, PointNet
+from qdp.policies.cloud_data import N_SKILLS
+from qdp.policies.qdp.config import TrainConfig, from_dict
+from qdp.policies.qdp.states import EE_DIM
+
+ACTION_DIM = 10
+
+
+@dataclass
+class BcConfig:
+    n_points: int = 512
+    table: bool = False
+    pointnet_dims: tuple[int, ...] = (64, 128, 256)
+    point_feat: int = 256
+    state_dims: tuple[int, ...] = (64, 64)
+    head_dims: tuple[int, ...] = (512, 512)
+    dropout: float = 0.1
+    horizon: int = 16
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+
+
+BC_PRESETS = {
+    "cpu": (BcConfig(), TrainConfig(steps=3000, batch_size=32, lr=1e-3, warmup_steps=200, threads=1)),
+    "paper": (BcConfig(n_points=4096, pointnet_dims=(64, 128, 256, 512), point_feat=512, head_dims=(1024, 1024)),
+              TrainConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=500, num_workers=8)),
+    "tiny": (BcConfig(n_points=64, pointnet_dims=(16, 32), point_feat=32, state_dims=(16,), head_dims=(32,),
+                      dropout=0.0),
+             TrainConfig(steps=2, batch_size=4, val_every=2, checkpoint_every=2, log_every=1, warmup_steps=1)),
+}
+
+
+def _mlp(d: int, dims: tuple[int, ...], dropout: float = 0.0) -> tuple[nn.Sequential, int]:
+    layers: list[nn.Module] = []
+    for h in dims:
+        layers += [nn.Linear(d, h), nn.ReLU()] + ([nn.Dropout(dropout)] if dropout else [])
+        d = h
+    return nn.Sequential(*layers), d
+
+
+class BcNet(nn.Module):
+    """``points (B, N, 3)``, ``agent (B, n_obs, 10 + n_skills)`` (normalised) -> ``(B, horizon, 10)``."""
+
+    def __init__(self, cfg: BcConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.pointnet = PointNet(3, cfg.pointnet_dims, cfg.point_feat, norm="layer")
+        self.state, ds = _mlp(cfg.n_obs_steps * (EE_DIM + N_SKILLS), cfg.state_dims)
+        self.head, dh = _mlp(cfg.point_feat + ds, cfg.head_dims, cfg.dropout)
+        self.out = nn.Linear(dh, cfg.horizon * ACTION_DIM)
+
+    def forward(self, points: torch.Tensor, agent: torch.Tensor) -> torch.Tensor:
+        z = torch.cat([self.pointnet(points), self.state(agent.flatten(1))], dim=-1)
+        return self.out(self.head(z)).view(-1, self.cfg.horizon, ACTION_DIM)
+
+
+class BcModel(nn.Module):
+    kind = "bc"
+
+    def __init__(self, cfg: BcConfig, normalizers: dict[str, Normalizer]):
+        super().__init__()
+        self.cfg = cfg
+        self.net = BcNet(cfg)
+        missing = {"points", "agent", "action"} - set(normalizers)
+        if missing:
+            raise ValueError(f"BC normalisers missing {sorted(missing)}")
+        self.normalizers = normalizers
+
+    def export_meta(self) -> dict:
+        return {"config": asdict(self.cfg), "normalizers": {k: v.state_dict() for k, v in self.normalizers.items()}}
+
+    @classmethod
+    def from_meta(cls, meta: dict) -> "BcModel":
+        return cls(from_dict(BcConfig, meta["config"]),
+                   {k: Normalizer.from_state_dict(v) for k, v in meta["normalizers"].items()})
+
+    def _inputs(self, points, agent):
+        want = (self.cfg.n_obs_steps, EE_DIM + N_SKILLS)
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must be (B, N, 3), got shape {tuple(points.shape)}")
+        if agent.dim() != 3 or tuple(agent.shape[1:]) != want:
+            raise ValueError(f"agent state must be (B, {want[0]}, {want[1]}), got shape {tuple(agent.shape)}")
+        nz = self.normalizers
+        return nz["points"].normalize(points), nz["agent"].normalize(agent)
+
+    def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        pred = self.net(*self._inputs(batch["points"], batch["agent"]))
+        loss = F.mse_loss(pred, self.normalizers["action"].normalize(batch["action"]))
+        return loss, {"loss": loss.item()}
+
+    @torch.no_grad()
+    def predict(self, points: torch.Tensor, agent: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Raw action chunk ``(B, horizon, 10)``."""
+        return self.normalizers["action"].unnormalize(self.net(*self._inputs(points, agent)))

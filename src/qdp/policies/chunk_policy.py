@@ -1,0 +1,95 @@
+"""Runtime of the point-cloud baselines (BC, DP3): cloud + proprioception -> action chunks.
+
+Same interface as QDP's runtime (``act``, ``act_batch``, ``done``, ``reset``, ``reset_env``), so the
+evaluation swaps one for the other. The baselines estimate no part states, so they have no terminal
+check of their own: a skill ends when the *privileged* success predicate holds (an oracle the QDP
+runtime does not get) or at its time-out.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+from qdp.assembly.furniture import FurnitureSpec, get_furniture
+from qdp.assembly.skills import Query, Skill
+from qdp.policies.cloud_data import agent_state
+from qdp.policies.qdp.states import ee_state
+
+
+class ChunkPolicy:
+    def __init__(self, furniture: FurnitureSpec | str, model, cloud_source=None, seed: int = 0, n_envs: int = 1,
+                 device: str = "cpu", timeouts: dict | None = None):
+        self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
+        self.model = model.eval().to(device)
+        self.cfg = model.cfg
+        if cloud_source is None:
+            from qdp.perception.synthetic import SyntheticCloud
+
+            cloud_source = SyntheticCloud(self.spec, n_points=self.cfg.n_points, table=self.cfg.table, seed=seed)
+        self.cloud_source = cloud_source
+        self.device = torch.device(device)
+        self.n_envs = n_envs
+        self.timeouts = timeouts or {}
+        self.seed = seed
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.seed = seed
+        self.gen = torch.Generator().manual_seed(int(self.seed))
+        self.slots = [self._slot() for _ in range(self.n_envs)]
+
+    def _slot(self) -> dict:
+        return {"query": None, "hist": deque(maxlen=self.cfg.n_obs_steps), "queue": deque(), "steps": 0}
+
+    def reset_env(self, env: int, seed: int | None = None) -> None:
+        self.slots[env] = self._slot()
+
+    def act_batch(self, obs_list: list[dict], queries: list[Query], envs: list[int] | None = None) -> np.ndarray:
+        from qdp.policies.qdp.runtime import _clip_width
+
+        envs = list(range(len(obs_list))) if envs is None else list(envs)
+        due = []
+        for b, (e, o, q) in enumerate(zip(envs, obs_list, queries)):
+            s = self.slots[e]
+            if s["query"] != q:
+                if not 0 <= q.part < self.spec.n_parts:
+                    raise ValueError(f"query part {q.part} does not exist in {self.spec.name}")
+                s.update(self._slot(), query=q)
+            r = o["robot"]
+            ee = ee_state(r["ee_pos"], r["ee_quat"], np.asarray(r["gripper_width"]).reshape(1))
+            s["hist"].append(agent_state(ee, int(q.skill)))
+            while len(s["hist"]) < self.cfg.n_obs_steps:
+                s["hist"].appendleft(s["hist"][0])
+            if not s["queue"]:
+                due.append(b)
+        if due:
+            pts = np.stack([np.asarray(self.cloud_source.cloud(_clip_width(obs_list[b])).points, np.float32) for b in due])
+            agent = np.stack([np.stack(self.slots[envs[b]]["hist"]) for b in due])
+            chunk = self.model.predict(torch.from_numpy(pts).to(self.device),
+                                       torch.as_tensor(agent, dtype=torch.float32, device=self.device),
+                                       generator=self.gen).cpu().numpy()
+            start = self.cfg.n_obs_steps - 1
+            for b, c in zip(due, chunk):
+                self.slots[envs[b]]["queue"].extend(c[start:start + self.cfg.n_action_steps])
+        out = np.empty((len(envs), 10))
+        for b, e in enumerate(envs):
+            out[b] = self.slots[e]["queue"].popleft()
+            self.slots[e]["steps"] += 1
+        return out
+
+    def act(self, obs: dict, query: Query) -> np.ndarray:
+        return self.act_batch([obs], [query], [0])[0]
+
+    def done(self, obs: dict, query: Query, env: int = 0) -> bool:
+        from qdp.expert.policy import skill_succeeded
+
+        s = self.slots[env]
+        if s["query"] != query:
+            return False
+        if s["steps"] >= self.timeouts.get(Skill(query.skill), 10**9):
+            return True
+        return bool(skill_succeeded(self.spec, obs, query))
