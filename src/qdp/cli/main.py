@@ -109,9 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="outputs/render")
     r.set_defaults(func=_cmd_render)
 
+    from qdp.cli import eval as _eval
     from qdp.cli import pointcloud as _pointcloud
     from qdp.cli import train as _train
 
+    _eval.register(sub)
     _pointcloud.register(sub)
     _train.register(sub)
     return p

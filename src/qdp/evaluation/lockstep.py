@@ -32,17 +32,46 @@ class _Run:
     active: bool = False
 
 
+POSE_ERROR_MM = 5.0
+"""A failed skill whose mean part or contact position estimate was off by more than this (mm) is
+attributed to pose estimation, otherwise to manipulation."""
+
+
+def default_setup(env, seed: int):
+    """Reset with ``seed``, draw a random executable order with the same seed: ``(obs, queries, order)``."""
+    from qdp.expert.policy import random_assembly_order, task_queries
+
+    spec = env.unwrapped.furniture
+    obs, _ = env.reset(seed=seed)
+    order = random_assembly_order(spec, np.random.default_rng(seed))
+    return obs, task_queries(spec, order), order
+
+
+def failure_cause(ok: bool, unstable: bool, diag: dict | None) -> str | None:
+    if ok:
+        return None
+    if unstable:
+        return "sim_unstable"
+    if not diag:
+        return "manipulation"
+    worst = max(v for v in diag.values() if v is not None)
+    return "pose_estimation" if worst > POSE_ERROR_MM else "manipulation"
+
+
 def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], object], seeds: list[int],
                  n_envs: int = 4, skill_timeouts: dict | None = None, progress: bool = True,
-                 on_episode: Callable[[EpisodeResult], None] | None = None, reset_options: dict | None = None
-                 ) -> list[EpisodeResult]:
+                 on_episode: Callable[[EpisodeResult], None] | None = None, setup=default_setup,
+                 before_step: Callable | None = None) -> list[EpisodeResult]:
     """Run one episode per seed over ``n_envs`` environments; results in seed order.
 
     ``make_policy(n_envs)`` returns a policy with ``act_batch(obs_list, queries, envs)``,
     ``done(obs, query, env)`` and ``reset_env(env, seed)``, or a plain policy (one per env).
+    ``setup(env, seed) -> (obs, queries, order)`` starts an episode (default: reset + random
+    order). ``before_step(slot, env, seed, query, step_in_skill)`` runs before every step (for
+    perturbations, video frames); it may return a new observation (e.g. after moving a part).
     """
     from qdp.assembly.predicates import scene_state_from_obs, task_success
-    from qdp.expert.policy import random_assembly_order, skill_succeeded, task_queries
+    from qdp.expert.policy import skill_succeeded
 
     timeouts = {**DEFAULT_SKILL_TIMEOUTS, **(skill_timeouts or {})}
     n_envs = max(1, min(n_envs, len(seeds)))
@@ -67,9 +96,7 @@ def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], ob
             r.active = False
             return
         r.seed = int(todo.pop(0))
-        r.obs, _ = r.env.reset(seed=r.seed, options=reset_options)
-        order = random_assembly_order(spec, np.random.default_rng(r.seed))
-        r.queries = task_queries(spec, order)
+        r.obs, r.queries, order = setup(r.env, r.seed)
         r.k, r.steps, r.active = 0, 0, True
         r.result = EpisodeResult(seed=r.seed, order=[(int(a), int(b)) for a, b in order])
         if batched is not None:
@@ -81,8 +108,9 @@ def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], ob
         r = runs[e]
         q = r.queries[r.k]
         ok = (not r.result.sim_unstable) and skill_succeeded(spec, r.obs, q)
+        diag = batched.skill_diagnostics(e) if batched is not None and hasattr(batched, "skill_diagnostics") else None
         r.result.outcomes.append(SkillOutcome(Skill(q.skill).name.lower(), q.part, q.contact, bool(ok), r.steps,
-                                              policy_done))
+                                              policy_done, failure_cause(ok, r.result.sim_unstable, diag), diag))
         r.result.steps += r.steps
         r.k, r.steps = r.k + 1, 0
         if not ok or r.k >= len(r.queries):
@@ -117,6 +145,8 @@ def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], ob
             acts = [policies[e].act(runs[e].obs, runs[e].queries[runs[e].k]) for e in live]
         for e, a in zip(live, acts):
             r = runs[e]
+            if before_step is not None:
+                before_step(e, r.env, r.seed, r.queries[r.k], r.steps)
             r.obs, _, _, truncated, info = r.env.step(a)
             r.steps += 1
             if info["sim_unstable"] or truncated:

@@ -21,6 +21,11 @@ class SkillOutcome:
     success: bool
     steps: int
     policy_done: bool
+    cause: str | None = None
+    """Why a failed skill failed: ``pose_estimation``, ``manipulation`` or ``sim_unstable``
+    (None for a success, or when the policy gives no diagnostics)."""
+    est_error_mm: dict | None = None
+    """Mean estimation errors during the skill (privileged diagnostics of QDP), mm."""
 
 
 @dataclass

@@ -66,6 +66,8 @@ class _Slot:
         self.steps = 0
         self.rest_z: float | None = None
         self.last: dict | None = None
+        self.err = np.zeros(2)  # summed part / contact position errors (m), privileged diagnostics
+        self.n_err = np.zeros(2)
 
 
 class QdpPolicy:
@@ -196,6 +198,8 @@ class QdpPolicy:
         for e, q in zip(envs, queries):
             self._begin(self.slots[e], q)
         ests = self.estimate(obs_list, queries)
+        if not self.uses_true_states:
+            self._diagnose(obs_list, queries, envs, ests)
         due: dict[Skill, list[int]] = {}
         for b, (e, est) in enumerate(zip(envs, ests)):
             s = self.slots[e]
@@ -221,6 +225,30 @@ class QdpPolicy:
             out[b] = s.queue.popleft()
             s.steps += 1
         return out
+
+    def _diagnose(self, obs_list, queries, envs, ests) -> None:
+        """Accumulate estimation errors against the simulator's true states, when the observation
+        carries them (privileged: used only to attribute failures, never to act)."""
+        if any("contacts" not in o for o in obs_list):
+            return
+        qa = np.stack([q.as_array() for q in queries])
+        tg = queried_targets(self.spec, qa, np.stack([o["parts"] for o in obs_list]),
+                             np.stack([o["contacts"] for o in obs_list]), self.rotation)
+        for b, e in enumerate(envs):
+            s = self.slots[e]
+            s.err[0] += np.linalg.norm(ests[b]["part_pos"] - tg["part_pos"][b])
+            s.n_err[0] += 1
+            if qa[b, 2] >= 0:
+                s.err[1] += np.linalg.norm(ests[b]["contact_pos"] - tg["contact_pos"][b])
+                s.n_err[1] += 1
+
+    def skill_diagnostics(self, env: int = 0) -> dict | None:
+        """Mean part / contact position estimation errors (mm) over the current skill so far."""
+        s = self.slots[env]
+        if self.uses_true_states or s.n_err[0] == 0:
+            return None
+        return {"part_pos": float(s.err[0] / s.n_err[0] * 1000),
+                "contact_pos": float(s.err[1] / s.n_err[1] * 1000) if s.n_err[1] else None}
 
     def act(self, obs: dict, query: Query) -> np.ndarray:
         return self.act_batch([obs], [query], [0])[0]

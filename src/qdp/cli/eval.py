@@ -1,0 +1,46 @@
+"""``qdp eval``: evaluate a policy with the paper's protocol (resumable), optionally with videos."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from qdp.evaluation.harness import EvalConfig, evaluate, record_videos
+
+    cfg = EvalConfig(policy=args.policy, policy_dir=args.policy_dir, name=args.name, label=args.label,
+                     furniture=args.furniture, randomness=args.randomness, rollouts=args.rollouts,
+                     repetitions=args.repetitions, envs=args.envs, workers=args.workers, seed=args.seed,
+                     breakdown=args.breakdown, checkpoint_step=args.checkpoint_step)
+    out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
+    res = evaluate(cfg, out, progress=not args.quiet)
+    if args.videos:
+        for p in record_videos(cfg, args.videos, args.video_dir or f"outputs/eval/{cfg.name}"):
+            print(p)
+    summary = {s: (None if v["mean"] is None else f"{v['mean']:.2f} ± {v['std']:.2f}") for s, v in res["per_skill"].items()}
+    print(json.dumps({"row": cfg.label, "per_skill": summary, "task_success": res["task_success"]["mean"],
+                      "failure_causes": res["failure_causes"], "out": out}, indent=1))
+    return 0
+
+
+def register(sub) -> None:
+    e = sub.add_parser("eval", help="evaluate a policy per skill with the paper's protocol (resumable)")
+    e.add_argument("--policy", default="qdp", help="expert | qdp | qdp-a | bc | dp3")
+    e.add_argument("--policy-dir", default="runs/qdp_cpu", help="folder written by qdp train (ablations: their own)")
+    e.add_argument("--name", default=None, help="row name (default: policy[-breakdown])")
+    e.add_argument("--label", default=None, help="row label in tables (e.g. 'QDP w/o rot-inv')")
+    e.add_argument("--furniture", default="one_leg", choices=["one_leg", "square_table"])
+    e.add_argument("--randomness", default="med", choices=["low", "med", "high"])
+    e.add_argument("--rollouts", type=int, default=50, help="roll-outs per repetition (paper: 50)")
+    e.add_argument("--repetitions", type=int, default=5, help="repetitions with their own seeds (paper: 5)")
+    e.add_argument("--envs", type=int, default=10, help="environments stepped together per worker (paper: 10)")
+    e.add_argument("--workers", type=int, default=2, help="worker processes")
+    e.add_argument("--seed", type=int, default=20_000, help="repetition s uses seeds seed + 1000 s + r")
+    e.add_argument("--breakdown", default=None, choices=["shape", "order", "tabletop"])
+    e.add_argument("--checkpoint-step", type=int, default=None, help="evaluate the EMA weights of checkpoint step N")
+    e.add_argument("--videos", type=int, default=0, help="also record this many roll-outs as MP4")
+    e.add_argument("--video-dir", default=None)
+    e.add_argument("--out", default=None, help="results JSON (default results/eval/<name>_<furniture>_<randomness>.json)")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=_cmd_eval)

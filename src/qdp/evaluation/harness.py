@@ -1,0 +1,338 @@
+"""``qdp eval``: the paper's evaluation protocol for any policy in our simulator.
+
+A row = one policy (the scripted expert, QDP, QDP-A, BC, DP3, or an ablation's policy folder),
+optionally under a breakdown, evaluated for ``repetitions`` x ``rollouts`` episodes (the paper:
+5 x 50) at a randomness level, in ``envs`` environments stepped in lockstep per worker process
+(inference batched across them). Repetition ``s`` uses the seeds ``seed + 1000 s + r``. Every
+finished episode is appended to ``<out>.episodes/part-<worker>.jsonl`` at once, so an interrupted
+evaluation resumes where it stopped; the results JSON (schema ``qdp-eval``) is rebuilt from the
+episodes and written atomically.
+
+Breakdowns (the paper's Table 1): ``shape`` — the task's leg replaced by the twisted variant (the
+cloud shows the twisted leg too); ``order`` — square_table with three legs already screwed in,
+the tabletop in its corner, and the final leg into the remaining hole (no stabilize);
+``tabletop`` — the tabletop kicked once during stabilize, grasp and insert (0.15 m/s horizontally
+in a random direction at a random step among the skill's first 20).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from qdp.assembly.skills import Skill
+
+SCHEMA, SCHEMA_VERSION = "qdp-eval", 1
+POLICIES = ("expert", "qdp", "qdp-a", "bc", "dp3")
+BREAKDOWNS = (None, "shape", "order", "tabletop")
+SKILLS = [s.name.lower() for s in Skill]
+LABELS = {"expert": "Expert (scripted)", "qdp": "QDP", "qdp-a": "QDP-A", "bc": "BC", "dp3": "DP3"}
+
+
+@dataclass
+class EvalConfig:
+    policy: str = "qdp"
+    policy_dir: str | None = "runs/qdp_cpu"
+    name: str | None = None
+    label: str | None = None
+    furniture: str = "one_leg"
+    randomness: str = "med"
+    rollouts: int = 50
+    repetitions: int = 5
+    envs: int = 10
+    workers: int = 1
+    seed: int = 20_000
+    breakdown: str | None = None
+    checkpoint_step: int | None = None
+    kick_speed: float = 0.15
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.policy not in POLICIES:
+            raise ValueError(f"unknown policy {self.policy!r}; choose one of {list(POLICIES)}")
+        if self.breakdown not in BREAKDOWNS:
+            raise ValueError(f"unknown breakdown {self.breakdown!r}; choose shape, order or tabletop")
+        if self.policy != "expert" and not self.policy_dir:
+            raise ValueError(f"policy {self.policy} needs --policy-dir (a folder written by qdp train)")
+        if self.rollouts < 1 or self.repetitions < 1:
+            raise ValueError("rollouts and repetitions must be at least 1")
+        self.name = self.name or self.policy + (f"-{self.breakdown}" if self.breakdown else "")
+        self.label = self.label or LABELS[self.policy] + (f" v/ {self.breakdown}" if self.breakdown else "")
+
+    def seeds(self) -> list[tuple[int, int]]:
+        return [(s, self.seed + 1000 * s + r) for s in range(self.repetitions) for r in range(self.rollouts)]
+
+
+# ------------------------------------------------------------------ policies
+def _model_dir(cfg: EvalConfig, run: str) -> Path:
+    root = Path(cfg.policy_dir) / run
+    if not root.exists():
+        raise FileNotFoundError(f"{root} does not exist: train it first (qdp train ...) or fix --policy-dir")
+    if cfg.checkpoint_step is None:
+        return root
+    ck = root / "checkpoints" / f"step_{cfg.checkpoint_step:07d}"
+    if not ck.exists():
+        have = sorted(p.name for p in (root / "checkpoints").glob("step_*"))
+        raise FileNotFoundError(f"{ck} does not exist; checkpoints there: {have}")
+    return ck
+
+
+def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
+    from qdp.expert.policy import ExpertPolicy
+
+    if cfg.policy == "expert":
+        return lambda n: ExpertPolicy(spec, seed=cfg.seed)
+    if cfg.policy in ("bc", "dp3"):
+        from qdp.perception import SyntheticCloud
+        from qdp.policies.chunk_policy import ChunkPolicy
+        from qdp.policies.registry import load_model
+
+        model = load_model(_model_dir(cfg, cfg.policy), cfg.policy)
+
+        def make(n):
+            cs = SyntheticCloud(spec, n_points=model.cfg.n_points, table=model.cfg.table, shape_variant=shape_variant,
+                                seed=cfg.seed)
+            return ChunkPolicy(spec, model, cs, seed=cfg.seed, n_envs=n)
+
+        return make
+    from qdp.perception import SyntheticCloud
+    from qdp.policies.qdp.runtime import QdpPolicy
+    from qdp.policies.registry import load_model
+
+    decs = {Skill.parse(s): load_model(_model_dir(cfg, f"decoder_{s}"), "qdp-decoder") for s in SKILLS}
+    enc = None if cfg.policy == "qdp-a" else load_model(_model_dir(cfg, "encoder"), "qdp-encoder")
+
+    def make(n):
+        cs = None
+        if enc is not None:
+            cs = SyntheticCloud(spec, n_points=enc.cfg.n_points, table=enc.cfg.table, shape_variant=shape_variant,
+                                seed=cfg.seed)
+        return QdpPolicy(spec, decs, enc, cloud_source=cs, seed=cfg.seed, n_envs=n)
+
+    return make
+
+
+# ------------------------------------------------------------------ episodes
+def _episode_setup(cfg: EvalConfig):
+    from qdp.evaluation.lockstep import default_setup
+
+    if cfg.breakdown != "order":
+        return default_setup
+
+    def setup(env, seed):
+        from qdp.assembly.skills import NO_CONTACT, Query
+
+        spec = env.unwrapped.furniture
+        rng = np.random.default_rng(seed)
+        legs = [spec.part_id(p.name) for p in spec.parts if p.name != spec.base]
+        legs = list(rng.permutation(legs))
+        holes = list(rng.permutation(spec.n_contacts))
+        assembled = {spec.parts[legs[k]].name: spec.contacts[holes[k]].name for k in range(len(legs) - 1)}
+        obs, _ = env.reset(seed=seed, options={"assembled": assembled, "tabletop_in_corner": True})
+        leg, hole = int(legs[-1]), int(holes[len(legs) - 1])
+        qs = [Query(Skill.GRASP, leg, NO_CONTACT), Query(Skill.INSERT, leg, hole), Query(Skill.SCREW, leg, hole)]
+        return obs, qs, [(leg, hole)]
+
+    return setup
+
+
+def _kicker(cfg: EvalConfig, base: str):
+    if cfg.breakdown != "tabletop":
+        return None
+    plan: dict = {}
+
+    def before_step(e, env, seed, query, step):
+        key = (e, seed, int(query.skill), query.part)
+        if Skill(query.skill) == Skill.SCREW:
+            return
+        if key not in plan:
+            rng = np.random.default_rng([seed, int(query.skill)])
+            a = rng.uniform(0, 2 * np.pi)
+            plan[key] = (int(rng.integers(0, 20)), cfg.kick_speed * np.array([np.cos(a), np.sin(a), 0.0]))
+        at, v = plan[key]
+        if step == at:
+            env.unwrapped.push_part(base, linear_velocity=v)
+
+    return before_step
+
+
+def _worker(args) -> int:
+    cfg_d, seeds, part = args
+    import torch
+
+    torch.set_num_threads(1)
+    from qdp.evaluation.lockstep import run_lockstep
+    from qdp.sim.env import AssemblyEnv
+
+    cfg = EvalConfig(**cfg_d)
+    furniture = "square_table" if cfg.breakdown == "order" else cfg.furniture
+    env0 = AssemblyEnv(furniture=furniture)
+    spec = env0.furniture
+    env0.close()
+    variants = {n: "twisted" for n in spec.targets} if cfg.breakdown == "shape" else None
+    rep_of = dict((sd, rep) for rep, sd in seeds)
+    part.parent.mkdir(parents=True, exist_ok=True)
+    with open(part, "a") as f:
+        def record(res):
+            d = res.as_dict()
+            d["repetition"] = rep_of[res.seed]
+            f.write(json.dumps(d) + "\n")
+            f.flush()
+
+        run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),
+                     make_policy_factory(cfg, spec, variants and "twisted"), [sd for _, sd in seeds],
+                     n_envs=cfg.envs, progress=False, on_episode=record, setup=_episode_setup(cfg),
+                     before_step=_kicker(cfg, spec.base))
+    return len(seeds)
+
+
+def read_episodes(folder: Path) -> list[dict]:
+    """Episodes recorded so far (a torn last line from a kill is ignored)."""
+    out = []
+    for p in sorted(folder.glob("part-*.jsonl")):
+        for line in p.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return out
+
+
+def summarize(cfg: EvalConfig, episodes: list[dict]) -> dict:
+    reps = sorted({e["repetition"] for e in episodes})
+    skills = SKILLS if cfg.breakdown != "order" else SKILLS[1:]
+    per_skill, per_rep_task = {}, []
+    causes = {s: {} for s in SKILLS}
+    for s in SKILLS:
+        rates, att, ok = [], 0, 0
+        for rep in reps:
+            a = k = 0
+            for e in episodes:
+                if e["repetition"] != rep:
+                    continue
+                for o in e["outcomes"]:
+                    if o["skill"] == s:
+                        a += 1
+                        k += int(o["success"])
+            if a:
+                rates.append(k / a)
+            att, ok = att + a, ok + k
+        per_skill[s] = {"mean": float(np.mean(rates)) if rates else None,
+                        "std": float(np.std(rates)) if rates else None,
+                        "per_repetition": rates, "attempts": att, "successes": ok}
+    for rep in reps:
+        eps = [e for e in episodes if e["repetition"] == rep]
+        per_rep_task.append(float(np.mean([e["success"] for e in eps])))
+    for e in episodes:
+        for o in e["outcomes"]:
+            if not o["success"]:
+                c = o.get("cause") or "manipulation"
+                causes[o["skill"]][c] = causes[o["skill"]].get(c, 0) + 1
+    lengths = [e["steps"] for e in episodes]
+    return {
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "name": cfg.name, "label": cfg.label,
+        "policy": cfg.policy, "policy_dir": cfg.policy_dir, "furniture": cfg.furniture, "randomness": cfg.randomness,
+        "breakdown": cfg.breakdown, "rollouts": cfg.rollouts, "repetitions": cfg.repetitions,
+        "training_step": cfg.checkpoint_step if cfg.checkpoint_step is not None else cfg.extra.get("training_step"),
+        "skills": skills, "per_skill": per_skill,
+        "task_success": {"mean": float(np.mean(per_rep_task)) if per_rep_task else None,
+                         "std": float(np.std(per_rep_task)) if per_rep_task else None,
+                         "per_repetition": per_rep_task},
+        "failure_causes": causes,
+        "episode_length": {"median": float(np.median(lengths)) if lengths else None,
+                           "mean": float(np.mean(lengths)) if lengths else None},
+        "config": asdict(cfg),
+        "episodes": sorted(({"seed": e["seed"], "repetition": e["repetition"], "success": e["success"],
+                             "steps": e["steps"], "outcomes": e["outcomes"]} for e in episodes),
+                           key=lambda e: (e["repetition"], e["seed"])),
+    }
+
+
+def record_videos(cfg: EvalConfig, n: int, out_dir: str | Path, camera: str = "front",
+                  size: tuple[int, int] = (240, 320)) -> list[Path]:
+    """Videos of the first ``n`` roll-outs of repetition 0, captioned with the current query."""
+    from qdp.evaluation.demo import caption
+    from qdp.evaluation.lockstep import run_lockstep
+    from qdp.evaluation.video import VideoWriter
+    from qdp.sim.env import AssemblyEnv
+
+    furniture = "square_table" if cfg.breakdown == "order" else cfg.furniture
+    env0 = AssemblyEnv(furniture=furniture)
+    spec = env0.furniture
+    env0.close()
+    variants = {p: "twisted" for p in spec.targets} if cfg.breakdown == "shape" else None
+    out_dir = Path(out_dir)
+    paths = []
+    kick = _kicker(cfg, spec.base)
+    for _, seed in cfg.seeds()[:n]:
+        path = out_dir / f"{cfg.name}_seed{seed}.mp4"
+        with VideoWriter(path) as vw:
+            def frame(e, env, sd, query, step):
+                if kick is not None:
+                    kick(e, env, sd, query, step)
+                img = env.unwrapped.render_camera(camera, depth=False, segmentation=False).rgb
+                part = spec.parts[query.part].name
+                hole = spec.contacts[query.contact].name if query.contact >= 0 else "-"
+                vw.add(caption(img, f"{cfg.label}  seed {sd}  {Skill(query.skill).name.lower()}({part}, {hole})  t={step}"))
+
+            res = run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness,
+                                                   shape_variants=variants, image_size=size),
+                               make_policy_factory(cfg, spec, variants and "twisted"), [seed], n_envs=1,
+                               progress=False, setup=_episode_setup(cfg), before_step=frame)
+        paths.append(path)
+        (out_dir / f"{cfg.name}_seed{seed}.json").write_text(json.dumps(res[0].as_dict(), indent=1))
+    return paths
+
+
+def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
+    """Run (or resume) the evaluation of one row and write its results JSON to ``out``."""
+    from qdp.evaluation.video import write_json_atomic
+
+    out = Path(out)
+    folder = out.with_name(out.stem + ".episodes")
+    cfg_file = folder / "config.json"
+    mine = {k: v for k, v in asdict(cfg).items() if k not in ("envs", "workers")}
+    if cfg_file.is_file():
+        theirs = json.loads(cfg_file.read_text())
+        if theirs != json.loads(json.dumps(mine)):
+            raise ValueError(f"{folder} holds episodes of another evaluation configuration; "
+                             f"use another --out or delete that folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    cfg_file.write_text(json.dumps(mine, indent=1))
+    done = {(e["repetition"], e["seed"]) for e in read_episodes(folder)}
+    todo = [x for x in cfg.seeds() if x not in done]
+    t0 = time.perf_counter()
+    if todo:
+        w = max(1, min(cfg.workers, len(todo)))
+        n0 = len(list(folder.glob("part-*.jsonl")))
+        chunks = [todo[k::w] for k in range(w)]
+        jobs = [(asdict(cfg), c, folder / f"part-{n0 + k:03d}.jsonl") for k, c in enumerate(chunks)]
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(cfg.seeds()), initial=len(done), desc=f"eval {cfg.name}", dynamic_ncols=True)
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(max_workers=w, mp_context=mp.get_context("forkserver")) as ex:
+            futs = [ex.submit(_worker, j) for j in jobs]
+            while not all(f.done() for f in futs):
+                time.sleep(1.0)
+                if bar is not None:
+                    bar.n = len(read_episodes(folder))
+                    bar.refresh()
+            for f in futs:
+                f.result()  # re-raise a worker's error
+        if bar is not None:
+            bar.n = len(read_episodes(folder))
+            bar.close()
+    episodes = [e for e in read_episodes(folder) if (e["repetition"], e["seed"]) in set(cfg.seeds())]
+    res = summarize(cfg, episodes)
+    res["wall_time_s_this_run"] = round(time.perf_counter() - t0, 1)
+    write_json_atomic(out, res)
+    return res

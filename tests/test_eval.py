@@ -1,0 +1,72 @@
+"""The evaluation harness: protocol, results schema, resume after an interruption, breakdowns."""
+
+import json
+
+import pytest
+
+from qdp.evaluation.harness import EvalConfig, evaluate, read_episodes
+
+
+def _cfg(**kw):
+    base = dict(policy="expert", policy_dir=None, furniture="one_leg", randomness="low", rollouts=2, repetitions=2,
+                envs=2, workers=1, seed=500)
+    return EvalConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def expert_eval(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "expert.json"
+    return out, evaluate(_cfg(), out, progress=False)
+
+
+def test_expert_rows_have_the_schema_and_chained_rates(expert_eval):
+    out, res = expert_eval
+    assert json.loads(out.read_text()) == res
+    assert res["schema"] == "qdp-eval" and res["schema_version"] == 1
+    assert res["skills"] == ["stabilize", "grasp", "insert", "screw"]
+    assert len(res["episodes"]) == 4 and {e["repetition"] for e in res["episodes"]} == {0, 1}
+    assert [e["seed"] for e in res["episodes"]] == [500, 501, 1500, 1501]
+    for s, v in res["per_skill"].items():
+        assert len(v["per_repetition"]) == 2 and 0.0 <= v["mean"] <= 1.0
+    # the expert solves low randomness; a failure would carry a cause
+    assert res["task_success"]["mean"] == 1.0
+    for e in res["episodes"]:
+        assert [o["skill"] for o in e["outcomes"]] == res["skills"]
+        assert all(o["cause"] is None for o in e["outcomes"] if o["success"])
+
+
+def test_interrupted_evaluation_resumes_without_rerunning_recorded_episodes(expert_eval, tmp_path):
+    src, full = expert_eval
+    out = tmp_path / "expert.json"
+    folder = tmp_path / "expert.episodes"
+    folder.mkdir()
+    (folder / "config.json").write_text((src.with_name("expert.episodes") / "config.json").read_text())
+    lines = (src.with_name("expert.episodes") / "part-000.jsonl").read_text().splitlines()
+    # killed after three episodes, in the middle of writing the fourth
+    (folder / "part-000.jsonl").write_text("\n".join(lines[:3]) + "\n" + lines[3][:40])
+    res = evaluate(_cfg(), out, progress=False)
+    assert len(read_episodes(folder)) == 4
+    assert len((folder / "part-001.jsonl").read_text().splitlines()) == 1  # only the missing episode ran
+    assert res["per_skill"] == full["per_skill"] and res["task_success"] == full["task_success"]
+
+
+def test_another_configuration_in_the_same_folder_is_refused(expert_eval):
+    out, _ = expert_eval
+    with pytest.raises(ValueError, match="another evaluation configuration"):
+        evaluate(_cfg(randomness="med"), out, progress=False)
+
+
+def test_bad_configurations_are_refused():
+    with pytest.raises(ValueError, match="unknown policy"):
+        EvalConfig(policy="gpt")
+    with pytest.raises(ValueError, match="needs --policy-dir"):
+        EvalConfig(policy="qdp", policy_dir=None)
+    with pytest.raises(ValueError, match="unknown breakdown"):
+        _cfg(breakdown="gravity")
+
+
+def test_order_breakdown_starts_with_three_legs_in_and_skips_stabilize(tmp_path):
+    res = evaluate(_cfg(breakdown="order", rollouts=1, repetitions=1), tmp_path / "o.json", progress=False)
+    assert res["skills"] == ["grasp", "insert", "screw"] and res["per_skill"]["stabilize"]["mean"] is None
+    ep = res["episodes"][0]
+    assert [o["skill"] for o in ep["outcomes"]][0] == "grasp"
