@@ -262,3 +262,23 @@ def test_terminal_check_on_true_states_agrees_with_the_expert(tiny_policy, one_l
         pol.estimate([obs], [q])
         pol.slots[0].last = pol.estimate([obs], [q])[0]
         assert pol.done(obs, q), q
+
+
+def test_without_query_the_encoder_estimates_every_part_and_reads_out_the_queried_one(small_store, tmp_path):
+    from qdp.policies.qdp.train import train_encoder
+
+    cfg = override(TINY.encoder, query=False)
+    res = train_encoder(small_store, tmp_path / "enc", cfg, TINY.encoder_train, progress=False)
+    assert np.isfinite(res.final_train["loss"])
+    enc = load_model(tmp_path / "enc")
+    n = enc.net
+    assert n.head.out_features == n.n_parts * (3 + enc.rot_dim) + n.n_contacts * 3
+    pts, ee = torch.rand(2, cfg.n_points, 3), torch.rand(2, 10)
+    q = torch.tensor([[2, 1, 0], [2, 3, 2]])
+    out = enc.estimate(pts, ee, q)
+    raw = enc.normalizers["target"]  # the joint estimate's slots for part 1 / contact 0 equal the read-out
+    full = enc.net(enc.normalizers["points"].normalize(pts), enc.normalizers["ee"].normalize(ee), q)
+    part1 = full[0, 1 * (3 + enc.rot_dim):1 * (3 + enc.rot_dim) + 3]
+    assert torch.allclose(raw.unnormalize(torch.cat([part1, torch.zeros(3 + enc.rot_dim)]))[:3], out["part_pos"][0], atol=1e-5)
+    # a different query reads a different slot of the same joint estimate
+    assert not torch.allclose(out["part_pos"][0], out["part_pos"][1])

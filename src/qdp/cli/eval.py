@@ -9,10 +9,11 @@ import json
 def _cmd_eval(args: argparse.Namespace) -> int:
     from qdp.evaluation.harness import EvalConfig, evaluate, record_videos
 
-    cfg = EvalConfig(policy=args.policy, policy_dir=args.policy_dir, name=args.name, label=args.label,
+    cfg = EvalConfig(policy=args.policy, policy_dir=args.policy_dir, encoder_dir=args.encoder_dir, name=args.name, label=args.label,
                      furniture=args.furniture, randomness=args.randomness, rollouts=args.rollouts,
                      repetitions=args.repetitions, envs=args.envs, workers=args.workers, seed=args.seed,
-                     breakdown=args.breakdown, checkpoint_step=args.checkpoint_step)
+                     breakdown=args.breakdown, checkpoint_step=args.checkpoint_step,
+                     encoder_step=args.encoder_step)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -28,6 +29,8 @@ def register(sub) -> None:
     e = sub.add_parser("eval", help="evaluate a policy per skill with the paper's protocol (resumable)")
     e.add_argument("--policy", default="qdp", help="expert | qdp | qdp-a | bc | dp3")
     e.add_argument("--policy-dir", default="runs/qdp_cpu", help="folder written by qdp train (ablations: their own)")
+    e.add_argument("--encoder-dir", default=None,
+                   help="folder holding encoder/ when it is not --policy-dir (e.g. the w/o query ablation)")
     e.add_argument("--name", default=None, help="row name (default: policy[-breakdown])")
     e.add_argument("--label", default=None, help="row label in tables (e.g. 'QDP w/o rot-inv')")
     e.add_argument("--furniture", default="one_leg", choices=["one_leg", "square_table"])
@@ -39,6 +42,8 @@ def register(sub) -> None:
     e.add_argument("--seed", type=int, default=20_000, help="repetition s uses seeds seed + 1000 s + r")
     e.add_argument("--breakdown", default=None, choices=["shape", "order", "tabletop"])
     e.add_argument("--checkpoint-step", type=int, default=None, help="evaluate the EMA weights of checkpoint step N")
+    e.add_argument("--encoder-step", type=int, default=None,
+                   help="pair the decoders' checkpoint with this encoder checkpoint (default: the same step)")
     e.add_argument("--videos", type=int, default=0, help="also record this many roll-outs as MP4")
     e.add_argument("--video-dir", default=None)
     e.add_argument("--out", default=None, help="results JSON (default results/eval/<name>_<furniture>_<randomness>.json)")

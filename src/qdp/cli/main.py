@@ -111,10 +111,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     from qdp.cli import eval as _eval
     from qdp.cli import pointcloud as _pointcloud
+    from qdp.cli import report as _report
     from qdp.cli import train as _train
 
     _eval.register(sub)
     _pointcloud.register(sub)
+    _report.register(sub)
     _train.register(sub)
     return p
 

@@ -24,7 +24,7 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     from qdp.policies.qdp.train import train_encoder
 
     p = get_preset(args.preset)
-    cfg = override(p.encoder, rotation=args.rotation, n_points=args.points)
+    cfg = override(p.encoder, rotation=args.rotation, n_points=args.points, query=False if args.no_query else None)
     res = train_encoder(args.store, Path(args.out) / "encoder", cfg, override(p.encoder_train, **_overrides(args)),
                         resume=not args.no_resume, progress=not args.quiet)
     print(json.dumps(res.__dict__, indent=1))
@@ -86,6 +86,8 @@ def register(sub) -> None:
     e = tsub.add_parser("encoder", help="the query-centric encoder (all skills, synthetic clouds)")
     common(e)
     e.add_argument("--points", type=int, default=None, help="points per cloud (default: preset's)")
+    e.add_argument("--no-query", action="store_true",
+                   help="the w/o query ablation: estimate all parts jointly, read out the queried one")
     e.set_defaults(func=_cmd_encoder)
     d = tsub.add_parser("decoder", help="a skill's diffusion action decoder (or all four)")
     common(d)

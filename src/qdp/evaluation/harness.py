@@ -38,6 +38,7 @@ LABELS = {"expert": "Expert (scripted)", "qdp": "QDP", "qdp-a": "QDP-A", "bc": "
 class EvalConfig:
     policy: str = "qdp"
     policy_dir: str | None = "runs/qdp_cpu"
+    encoder_dir: str | None = None
     name: str | None = None
     label: str | None = None
     furniture: str = "one_leg"
@@ -49,6 +50,7 @@ class EvalConfig:
     seed: int = 20_000
     breakdown: str | None = None
     checkpoint_step: int | None = None
+    encoder_step: int | None = None
     kick_speed: float = 0.15
     extra: dict = field(default_factory=dict)
 
@@ -69,13 +71,14 @@ class EvalConfig:
 
 
 # ------------------------------------------------------------------ policies
-def _model_dir(cfg: EvalConfig, run: str) -> Path:
-    root = Path(cfg.policy_dir) / run
+def _model_dir(cfg: EvalConfig, run: str, step: int | None = None) -> Path:
+    root = Path(cfg.encoder_dir if run == "encoder" and cfg.encoder_dir else cfg.policy_dir) / run
     if not root.exists():
         raise FileNotFoundError(f"{root} does not exist: train it first (qdp train ...) or fix --policy-dir")
-    if cfg.checkpoint_step is None:
+    step = cfg.checkpoint_step if step is None else step
+    if step is None:
         return root
-    ck = root / "checkpoints" / f"step_{cfg.checkpoint_step:07d}"
+    ck = root / "checkpoints" / f"step_{step:07d}"
     if not ck.exists():
         have = sorted(p.name for p in (root / "checkpoints").glob("step_*"))
         raise FileNotFoundError(f"{ck} does not exist; checkpoints there: {have}")
@@ -105,7 +108,8 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
     from qdp.policies.registry import load_model
 
     decs = {Skill.parse(s): load_model(_model_dir(cfg, f"decoder_{s}"), "qdp-decoder") for s in SKILLS}
-    enc = None if cfg.policy == "qdp-a" else load_model(_model_dir(cfg, "encoder"), "qdp-encoder")
+    enc_step = cfg.encoder_step if cfg.encoder_step is not None else cfg.checkpoint_step
+    enc = None if cfg.policy == "qdp-a" else load_model(_model_dir(cfg, "encoder", enc_step), "qdp-encoder")
 
     def make(n):
         cs = None

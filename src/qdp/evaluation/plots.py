@@ -17,13 +17,19 @@ import html
 import math
 from pathlib import Path
 
-from qdp.evaluation.reports import SKILL_ORDER, ResultsError, validate_curves, validate_result
+from qdp.evaluation.reports import (
+    SKILL_ORDER,
+    ResultsError,
+    validate_curves,
+    validate_result,
+)
 
 # Okabe-Ito-like palette, safe for colour-blind readers; series keep fixed colours by name.
 SERIES_COLORS = {
     "QDP": (0, 114, 178), "QDP-A": (230, 159, 0), "DP3": (0, 158, 115), "BC": (204, 121, 167),
 }
 _EXTRA_COLORS = [(213, 94, 0), (86, 180, 233), (120, 120, 120), (240, 228, 66), (0, 0, 0)]
+SERIES_MARKERS = {"QDP": "circle", "QDP-A": "square", "DP3": "triangle", "BC": "diamond"}
 _MARKERS = ("circle", "square", "triangle", "diamond", "down")
 
 CAUSE_COLORS = {
@@ -37,8 +43,11 @@ CAUSE_LABELS = {
     "pose_estimation": "pose estimation", "manipulation": "manipulation", "sim_unstable": "sim. unstable",
     "timeout": "time-out (not reached)", "unspecified": "cause not recorded",
 }
-FLOW_COLOR = (86, 150, 200)
+W_SANKEY = 1500
+"""Width of the Sankey PNG in pixels; its height grows with the tallest stack of failures."""
+FLOW_COLOR = (110, 165, 215)
 DONE_COLOR = (0, 158, 115)
+SKIP_COLOR = (200, 200, 200)
 GRID = (228, 228, 228)
 AXIS = (60, 60, 60)
 TEXT = (25, 25, 25)
@@ -111,7 +120,7 @@ def _marker(draw, kind: str, x: float, y: float, r: float, fill) -> None:
 def _series_style(names: list[str]) -> dict[str, tuple[tuple[int, int, int], str]]:
     style, extra = {}, iter(_EXTRA_COLORS * 4)
     for i, n in enumerate(names):
-        style[n] = (SERIES_COLORS.get(n) or next(extra), _MARKERS[i % len(_MARKERS)])
+        style[n] = (SERIES_COLORS.get(n) or next(extra), SERIES_MARKERS.get(n) or _MARKERS[i % len(_MARKERS)])
     return style
 
 
@@ -158,7 +167,8 @@ def learning_curves_png(curves: dict, path: str | Path, title: str | None = None
     f_title, f_panel, f_tick, f_label, f_leg = _font(22), _font(17), _font(13), _font(14), _font(15)
 
     furn = curves.get("furniture") or ""
-    title = title or (f"Learning curves{': ' + furn if furn else ''} — per-skill success rate vs training step")
+    # (PIL's default font has no em dash or arrows: keep titles to ASCII, '±' and '·')
+    title = title or (f"Learning curves{', ' + furn if furn else ''}: per-skill success rate vs training step")
     _text(d, (W / 2, 16), title, f_title, anchor="ma")
     sub = curves.get("subtitle") or ("chained per-skill success (given the previous skill succeeded); "
                                      "band: ±1 std over repetitions")
@@ -182,10 +192,10 @@ def learning_curves_png(curves: dict, path: str | Path, title: str | None = None
         y0 = top + r * (mt + ph + mb) + mt
         x1, y1 = x0 + pw, y0 + ph
 
-        def X(v):
+        def X(v, x0=x0):
             return x0 + (v - xlo) / (xhi - xlo) * pw
 
-        def Y(v):
+        def Y(v, y1=y1):
             return y1 - v * ph
 
         _text(d, ((x0 + x1) / 2, y0 - 30), ptitle, f_panel, anchor="ma")
@@ -291,9 +301,9 @@ def sankey_flows(result: dict, max_episodes: int = 100) -> dict:
         by_skill: dict[str, dict] = {}
         for o in e.get("outcomes") or []:
             s = o.get("skill")
-            if s in passed and (s not in by_skill or not o.get("success")):
-                if s not in by_skill or by_skill[s].get("success"):  # the first failure decides
-                    by_skill[s] = o
+            # keep the first outcome of a skill, unless a later one is its first failure
+            if s in passed and (s not in by_skill or (not o.get("success") and by_skill[s].get("success"))):
+                by_skill[s] = o
         entered["start"] += 1
         left = False
         for k, s in enumerate(skills):
@@ -350,7 +360,18 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
     fl = sankey_flows(result, max_episodes)
     N = fl["episodes"]
     causes = _cause_order(fl)
-    W, H = 1500, 700
+    stages = fl["stages"]
+    x_left, x_right, node_w = 90, W_SANKEY - 170, 22
+    xs = [x_left + (x_right - x_left) * i / (len(stages) - 1) for i in range(len(stages))]
+    y_top, main_h, gap = 120, 300, 30
+    scale = main_h / max(N, 1)
+
+    def hgt(n):
+        return 0.0 if n == 0 else max(2.0, n * scale)
+
+    fail_y0 = y_top + main_h + 60          # failure boxes start here
+    stack = max([sum(hgt(n) + gap for n in fl["failed"][s].values() if n) - gap for s in stages[1:-1]] + [0])
+    W, H = W_SANKEY, int(max(640, fail_y0 + stack + 100))
     img = Image.new("RGB", (W, H), "white")
     f_title, f_node, f_cnt, f_small, f_leg = _font(22), _font(16), _font(15), _font(13), _font(14)
     d = ImageDraw.Draw(img)
@@ -362,16 +383,6 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
     _text(d, (W / 2, 46), "band widths proportional to roll-outs; failures branch off at the skill that failed, "
                           "split by cause", f_small, fill=(90, 90, 90), anchor="ma")
 
-    stages = fl["stages"]
-    x_left, x_right, node_w = 90, W - 150, 22
-    xs = [x_left + (x_right - x_left) * i / (len(stages) - 1) for i in range(len(stages))]
-    y_top, main_h = 120, 300
-    scale = main_h / max(N, 1)
-
-    def hgt(n):
-        return 0.0 if n == 0 else max(2.0, n * scale)
-
-    fail_y0 = y_top + main_h + 70          # failure boxes start here
     layer = Image.new("RGBA", img.size, (0, 0, 0, 0))
     ld = ImageDraw.Draw(layer)
     node_boxes = []
@@ -390,7 +401,8 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
             note = f"{fl['passed'][st]}/{att} passed" if att else "not attempted"
             if att and skp:
                 note += f", {skp} skipped"
-        node_boxes.append((x, y_top, x + node_w, y_top + hgt(n_in), st, note))
+        n_skip = fl["skipped"].get(st, 0)
+        node_boxes.append((x, y_top, x + node_w, y_top + hgt(n_in), st, note, hgt(n_in - n_skip)))
         if st == "assembled":
             break
         if n_out > 0:
@@ -409,21 +421,23 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
             _band(ld, x + node_w, ya, ya + h, bx, by, by + h, CAUSE_COLORS.get(c, (120, 120, 120)) + (150,))
             fail_boxes.append((bx, by, bx + 14, by + h, c, n))
             ya += h
-            by += h + 30
+            by += h + gap
     img.paste(Image.alpha_composite(img.convert("RGBA"), layer).convert("RGB"))
     d = ImageDraw.Draw(img)
 
     for x, y, n, h in flow_labels:
         s = str(n)
-        tw, th = _text_size(d, s, f_cnt)
+        th = _text_size(d, s, f_cnt)[1]
         if h >= th + 6:
-            _text(d, (x, y), s, f_cnt, fill="white", anchor="mm")
+            _text(d, (x, y), s, f_cnt, anchor="mm")
         else:
             _text(d, (x, y - h / 2 - 4), s, f_cnt, anchor="md")
-    for x0, y0, x1, y1, st, note in node_boxes:
+    for x0, y0, x1, y1, st, note, h_att in node_boxes:
         col = (DONE_COLOR if st == "assembled" else (70, 70, 70))
-        if y1 > y0:
-            d.rectangle([x0, y0, x1, max(y1, y0 + 2)], fill=col)
+        if y1 > y0:  # skipped roll-outs (skill not attempted) in light grey below the attempted ones
+            d.rectangle([x0, y0, x1, max(y1, y0 + 2)], fill=SKIP_COLOR)
+        if h_att > 0:
+            d.rectangle([x0, y0, x1, max(y0 + h_att, y0 + 2)], fill=col)
         _text(d, ((x0 + x1) / 2, y0 - 34), st, f_node, anchor="ma")
         _text(d, ((x0 + x1) / 2, y0 - 14), note, f_small, fill=(70, 70, 70), anchor="ma")
     for x0, y0, x1, y1, c, n in fail_boxes:
@@ -431,30 +445,26 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
         d.rectangle([x0, y0, x1, max(y1, y0 + 2)], fill=col)
         _text(d, (x1 + 6, (y0 + max(y1, y0 + 2)) / 2), f"{n} {CAUSE_LABELS.get(c, c)}", f_small, anchor="lm")
 
-    # per-skill chained rate under the failure area, and the legend
-    ly = H - 50
-    lx = x_left
-    _text(d, (lx, ly + 8), "failure cause:", f_leg, anchor="lm")
-    lx += _text_size(d, "failure cause:", f_leg)[0] + 16
-    for c in causes or ["pose_estimation", "manipulation"]:
-        col = CAUSE_COLORS.get(c, (120, 120, 120))
+    # legend: the two kinds of flow, then the failure causes present
+    ly, lx = H - 46, x_left
+    items = [(FLOW_COLOR, "continuing"), (DONE_COLOR, f"assembled: {fl['assembled']}/{N} ({fl['assembled'] / N:.0%})")]
+    if any(fl["skipped"].values()):
+        items.append((SKIP_COLOR, "skill not attempted (passed through)"))
+    items += [(CAUSE_COLORS.get(c, (120, 120, 120)), "failed: " + CAUSE_LABELS.get(c, c)) for c in causes]
+    for col, lab in items:
         d.rectangle([lx, ly, lx + 16, ly + 16], fill=col)
-        lab = CAUSE_LABELS.get(c, c)
         _text(d, (lx + 22, ly + 8), lab, f_leg, anchor="lm")
-        lx += 22 + _text_size(d, lab, f_leg)[0] + 28
-    d.rectangle([lx, ly, lx + 16, ly + 16], fill=FLOW_COLOR)
-    _text(d, (lx + 22, ly + 8), "continuing", f_leg, anchor="lm")
-    lx += 22 + _text_size(d, "continuing", f_leg)[0] + 28
-    d.rectangle([lx, ly, lx + 16, ly + 16], fill=DONE_COLOR)
-    _text(d, (lx + 22, ly + 8), f"assembled: {fl['assembled']}/{N} ({fl['assembled'] / N:.0%})", f_leg, anchor="lm")
+        lx += 22 + _text_size(d, lab, f_leg)[0] + 30
     return _save(img, path)
 
 
-def sankey_html(result: dict, path: str | Path, max_episodes: int = 100, png_name: str | None = None) -> Path:
-    """Write an HTML page with the Sankey PNG (written beside it) and a table of the flows."""
+def sankey_html(result: dict, path: str | Path, max_episodes: int = 100, png_name: str | None = None,
+                title: str | None = None) -> Path:
+    """Write an HTML page with the Sankey PNG (written beside it, as ``png_name`` or the page's
+    name with ``.png``) and a table of the flows. Returns the page's path."""
     path = Path(path)
     png = path.with_suffix(".png") if png_name is None else path.with_name(png_name)
-    sankey_png(result, png, max_episodes)
+    sankey_png(result, png, max_episodes, title=title)
     fl = sankey_flows(result, max_episodes)
     causes = _cause_order(fl)
     head = "".join(f"<th>{html.escape(CAUSE_LABELS.get(c, c))}</th>" for c in causes)

@@ -28,8 +28,8 @@ import json
 import math
 import os
 import re
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 SCHEMA = "qdp-eval"
 CURVES_SCHEMA = "qdp-curves"
@@ -388,8 +388,8 @@ def paper_table(rows: list[dict], paper: bool = True, command: str | None = None
     prows = [row_key(r) for r in rows if row_key(r) in PAPER_TABLE1]
     if paper and prows:
         pentries = [(_ROW_LABEL[k], _ROW_BLOCK[k], PAPER_TABLE1[k], PAPER_TASK_SUCCESS.get(k)) for k in prows]
-        out += ["", "The paper's Table 1 for the same rows (FurnitureSim in Isaac Gym, one_leg, Medium "
-                    "randomness, 5 × 50 roll-outs; its task success is given for QDP only):", "",
+        out += ["", ("The paper's Table 1 for the same rows (FurnitureSim in Isaac Gym, one_leg, Medium "
+                     "randomness, 5 × 50 roll-outs; its task success is given for QDP only):"), "",
                 _table(pentries, [s for s in skills if s in SKILL_ORDER], "one_leg task")]
     return "\n".join(out) + "\n"
 

@@ -22,7 +22,9 @@ class EncoderConfig:
     width of the end-effector layer. fusion_dims, dropout: the fusion MLP. rotation: ``rotinv``
     (two angles, :mod:`qdp.policies.qdp.states`) or ``quat`` (the w/o rot-inv ablation).
     alpha, beta, gamma: weights of the part-position, part-rotation and contact-position terms
-    (on normalised targets).
+    (on normalised targets). query: the query-centric structure; ``False`` is the w/o query
+    ablation (no query embeddings: the states of all parts and contacts are estimated jointly
+    and the queried part's and contact's slots are read out).
     """
 
     n_points: int = 1024
@@ -34,6 +36,7 @@ class EncoderConfig:
     fusion_dims: tuple[int, ...] = (256, 256)
     dropout: float = 0.1
     rotation: str = "rotinv"
+    query: bool = True
     alpha: float = 1.0
     beta: float = 0.5
     gamma: float = 1.0

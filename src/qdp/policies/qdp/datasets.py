@@ -22,7 +22,7 @@ from qdp.assembly.skills import Skill
 from qdp.data.sampler import segments, window_indices
 from qdp.data.store import DemoStore
 from qdp.models import Normalizer
-from qdp.policies.qdp.states import condition_vector, ee_state, queried_targets
+from qdp.policies.qdp.states import condition_vector, ee_state, part_rotation, queried_targets
 
 
 class Composer(Protocol):
@@ -73,8 +73,15 @@ class EncoderDataset(Dataset):
         width = store.step_array("gripper_width")[t]
         self.ee_raw = (ee_pos, ee_quat, width)
         self.ee = ee_state(ee_pos, ee_quat, width).astype(np.float32)
-        tg = queried_targets(self.spec, self.query, self.part_poses, store.step_array("contact_poses")[t], rotation)
+        contacts = store.step_array("contact_poses")[t]
+        tg = queried_targets(self.spec, self.query, self.part_poses, contacts, rotation)
         self.targets = {k: v.astype(np.float32) for k, v in tg.items()}
+        # every part's and contact's state, for the w/o query ablation's joint estimate
+        P = self.spec.n_parts
+        self.all_part_pos = self.part_poses[:, :, :3].astype(np.float32)
+        self.all_part_rot = part_rotation(self.spec, np.broadcast_to(np.arange(P), (len(t), P)),
+                                          self.part_poses[:, :, 3:], rotation).astype(np.float32)
+        self.all_contact_pos = contacts[:, :, :3].astype(np.float32)
         self._calls = 0
 
     def __len__(self) -> int:
@@ -99,6 +106,9 @@ class EncoderDataset(Dataset):
             "part_rot": self.targets["part_rot"][i],
             "contact_pos": self.targets["contact_pos"][i],
             "contact_mask": np.float32(self.targets["contact_mask"][i]),
+            "all_part_pos": self.all_part_pos[i],
+            "all_part_rot": self.all_part_rot[i],
+            "all_contact_pos": self.all_contact_pos[i],
         }
 
     def fit_normalizers(self, n_clouds: int = 256, seed: int = 0) -> dict[str, Normalizer]:

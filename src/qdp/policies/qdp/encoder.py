@@ -31,6 +31,7 @@ class EncoderNet(nn.Module):
     def __init__(self, cfg: EncoderConfig, n_skills: int, n_parts: int, n_contacts: int):
         super().__init__()
         self.n_skills, self.n_parts, self.n_contacts = n_skills, n_parts, n_contacts
+        self.query = cfg.query
         self.pointnet = PointNet(3, cfg.pointnet_dims, cfg.point_feat, norm="layer")
         e = cfg.embed_dim
         self.skill_emb = nn.Embedding(n_skills, e)
@@ -38,21 +39,22 @@ class EncoderNet(nn.Module):
         self.contact_emb = nn.Embedding(n_contacts + 1, e)  # last row = no contact
         self.ee = nn.Sequential(nn.Linear(EE_DIM, cfg.ee_dim), nn.ReLU())
         layers: list[nn.Module] = []
-        d = cfg.point_feat + 3 * e + cfg.ee_dim
+        d = cfg.point_feat + (3 * e if cfg.query else 0) + cfg.ee_dim
         for h in cfg.fusion_dims:
             layers += [nn.Linear(d, h), nn.ReLU(), nn.Dropout(cfg.dropout)]
             d = h
         self.fusion = nn.Sequential(*layers)
-        self.head = nn.Linear(d, 3 + rot_dim(cfg.rotation) + 3)
+        r = rot_dim(cfg.rotation)
+        self.head = nn.Linear(d, 3 + r + 3 if cfg.query else n_parts * (3 + r) + n_contacts * 3)
 
     def forward(self, points: torch.Tensor, ee: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
-        contact = torch.where(query[:, 2] < 0, torch.full_like(query[:, 2], self.n_contacts), query[:, 2])
-        z = torch.cat([
-            self.pointnet(points),
-            self.skill_emb(query[:, 0]), self.part_emb(query[:, 1]), self.contact_emb(contact),
-            self.ee(ee),
-        ], dim=-1)
-        return self.head(self.fusion(z))
+        """Query-centric: ``(B, 3 + r + 3)``; w/o query: ``(B, P (3 + r) + C 3)`` (all parts, then all contacts)."""
+        feats = [self.pointnet(points)]
+        if self.query:
+            contact = torch.where(query[:, 2] < 0, torch.full_like(query[:, 2], self.n_contacts), query[:, 2])
+            feats += [self.skill_emb(query[:, 0]), self.part_emb(query[:, 1]), self.contact_emb(contact)]
+        feats.append(self.ee(ee))
+        return self.head(self.fusion(torch.cat(feats, dim=-1)))
 
 
 class QueryCentricEncoder(nn.Module):
@@ -107,13 +109,35 @@ class QueryCentricEncoder(nn.Module):
         nz = self.normalizers
         return self.net(nz["points"].normalize(points), nz["ee"].normalize(ee), query.long())
 
+    def _select(self, y: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        """W/o query: read the queried part's and contact's slots out of the joint estimate."""
+        if self.cfg.query:
+            return y
+        P, C, r = self.net.n_parts, self.net.n_contacts, self.rot_dim
+        parts = y[:, : P * (3 + r)].view(-1, P, 3 + r)
+        contacts = y[:, P * (3 + r):].view(-1, C, 3)
+        b = torch.arange(len(y), device=y.device)
+        return torch.cat([parts[b, query[:, 1]], contacts[b, query[:, 2].clamp_min(0)]], dim=-1)
+
+    def _joint_loss(self, pred: torch.Tensor, batch: dict) -> torch.Tensor:
+        P, C, r = self.net.n_parts, self.net.n_contacts, self.rot_dim
+        nz = self.normalizers["target"]
+        lo, sc = nz.offset.to(pred), nz.scale.to(pred)
+        parts = torch.cat([batch["all_part_pos"], batch["all_part_rot"]], -1) * sc[: 3 + r] + lo[: 3 + r]
+        contacts = batch["all_contact_pos"] * sc[3 + r:] + lo[3 + r:]
+        w = self.loss_weights
+        e_p = ((pred[:, : P * (3 + r)].view(-1, P, 3 + r) - parts) ** 2 * w[: 3 + r]).sum(-1).mean(-1)
+        e_c = ((pred[:, P * (3 + r):].view(-1, C, 3) - contacts) ** 2 * w[3 + r:]).sum(-1).mean(-1)
+        return (e_p + e_c).mean()
+
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        pred = self._net(batch["points"], batch["ee"], batch["query"])
+        raw = self._net(batch["points"], batch["ee"], batch["query"])
+        pred = self._select(raw, batch["query"].long())
         target = self.normalizers["target"].normalize(
             torch.cat([batch["part_pos"], batch["part_rot"], batch["contact_pos"]], dim=-1))
         err = (pred - target) ** 2 * self.loss_weights
         err[:, -3:] = err[:, -3:] * batch["contact_mask"][:, None]
-        loss = err.sum(-1).mean()
+        loss = err.sum(-1).mean() if self.cfg.query else self._joint_loss(raw, batch)
         with torch.no_grad():
             out = self.split(self.normalizers["target"].unnormalize(pred))
             pos_mm = (out["part_pos"] - batch["part_pos"]).norm(dim=-1).mean() * 1000
@@ -128,4 +152,5 @@ class QueryCentricEncoder(nn.Module):
     @torch.no_grad()
     def estimate(self, points: torch.Tensor, ee: torch.Tensor, query: torch.Tensor) -> dict[str, torch.Tensor]:
         """Estimated ``part_pos (B, 3)`` m, ``part_rot (B, rot_dim)``, ``contact_pos (B, 3)`` m."""
-        return self.split(self.normalizers["target"].unnormalize(self._net(points, ee, query)))
+        y = self._select(self._net(points, ee, query), query.long())
+        return self.split(self.normalizers["target"].unnormalize(y))

@@ -1,0 +1,157 @@
+"""The paper's whole low-level evaluation in one command: train what is missing, evaluate every row
+of Table 1, the learning curves (Fig. 3) and the failure Sankey diagram (Fig. 7), then write the
+table, the PNGs and the README section.
+
+    python benchmarks/paper_eval.py --quick      # 1 x 20 roll-outs per row, 10 per curve point
+    python benchmarks/paper_eval.py              # the paper's 5 x 50 roll-outs per row
+
+Every step is resumable (training runs continue from their checkpoints, evaluations from their
+recorded episodes), so re-running the command after an interruption finishes the job. Training
+runs one model at a time on one core; evaluations use ``--workers`` processes.
+
+Rows: BC, DP3, QDP, QDP w/o query (encoder trained without the query structure, QDP's decoders),
+QDP w/o rot-inv (encoder and decoders with quaternions), QDP-A (decoders on true states), and QDP
+v/ shape, v/ order, v/ tabletop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+QDP = ".venv/bin/qdp" if Path(".venv/bin/qdp").exists() else "qdp"
+
+
+def sh(cmd: list[str], log: list) -> None:
+    t0 = time.perf_counter()
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+    log.append({"command": " ".join(cmd), "wall_time_s": round(time.perf_counter() - t0, 1)})
+
+
+def trained(run: Path) -> bool:
+    return (run / "model" / "meta.json").is_file()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--store", default="data/one_leg_med.zarr")
+    ap.add_argument("--runs", default="runs", help="where the policy folders live")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--quick", action="store_true", help="1 x 20 roll-outs per row, 10 per learning-curve point")
+    ap.add_argument("--rollouts", type=int, default=None)
+    ap.add_argument("--repetitions", type=int, default=None)
+    ap.add_argument("--curve-rollouts", type=int, default=None)
+    ap.add_argument("--rows", default="bc,dp3,qdp,qdp-noquery,qdp-quat,qdp-a,qdp-shape,qdp-order,qdp-tabletop")
+    ap.add_argument("--no-curves", action="store_true")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--envs", type=int, default=10)
+    ap.add_argument("--results", default="results/eval")
+    ap.add_argument("--readme", default="README.md")
+    a = ap.parse_args()
+    R = a.rollouts or (20 if a.quick else 50)
+    S = a.repetitions or (1 if a.quick else 5)
+    CR = a.curve_rollouts or (10 if a.quick else 50)
+    tag = "quick" if a.quick else "full"
+    runs = Path(a.runs)
+    main_dir, quat_dir, nq_dir = runs / f"qdp_{a.preset}", runs / f"qdp_{a.preset}_quat", runs / f"qdp_{a.preset}_noquery"
+    res_dir = Path(a.results) / tag
+    log: list = []
+    rows = a.rows.split(",")
+    t0 = time.perf_counter()
+
+    # ---------------------------------------------------------------- training
+    common = ["--store", a.store, "--preset", a.preset, "--quiet"]
+    if not trained(main_dir / "encoder"):
+        sh([QDP, "train", "encoder", "--out", str(main_dir), *common], log)
+    for s in ("stabilize", "grasp", "insert", "screw"):
+        if not trained(main_dir / f"decoder_{s}"):
+            sh([QDP, "train", "decoder", "--skill", s, "--out", str(main_dir), *common], log)
+    for b in ("bc", "dp3"):
+        if b in rows and not trained(main_dir / b):
+            sh([QDP, "train", b, "--out", str(main_dir), *common], log)
+    if "qdp-noquery" in rows and not trained(nq_dir / "encoder"):
+        sh([QDP, "train", "encoder", "--no-query", "--out", str(nq_dir), *common], log)
+    if "qdp-quat" in rows:
+        if not trained(quat_dir / "encoder"):
+            sh([QDP, "train", "encoder", "--rotation", "quat", "--out", str(quat_dir), *common], log)
+        for s in ("stabilize", "grasp", "insert", "screw"):
+            if not trained(quat_dir / f"decoder_{s}"):
+                sh([QDP, "train", "decoder", "--skill", s, "--rotation", "quat", "--out", str(quat_dir), *common], log)
+
+    # -------------------------------------------------------------- evaluation
+    spec = {
+        "bc": ["--policy", "bc", "--policy-dir", str(main_dir)],
+        "dp3": ["--policy", "dp3", "--policy-dir", str(main_dir)],
+        "qdp": ["--policy", "qdp", "--policy-dir", str(main_dir)],
+        "qdp-noquery": ["--policy", "qdp", "--policy-dir", str(main_dir), "--encoder-dir", str(nq_dir),
+                        "--name", "qdp-noquery", "--label", "QDP w/o query"],
+        "qdp-quat": ["--policy", "qdp", "--policy-dir", str(quat_dir), "--name", "qdp-quat",
+                     "--label", "QDP w/o rot-inv"],
+        "qdp-a": ["--policy", "qdp-a", "--policy-dir", str(main_dir)],
+        "qdp-shape": ["--policy", "qdp", "--policy-dir", str(main_dir), "--breakdown", "shape"],
+        "qdp-order": ["--policy", "qdp", "--policy-dir", str(main_dir), "--breakdown", "order"],
+        "qdp-tabletop": ["--policy", "qdp", "--policy-dir", str(main_dir), "--breakdown", "tabletop"],
+    }
+    outs = []
+    for row in rows:
+        out = res_dir / f"{row}.json"
+        sh([QDP, "eval", *spec[row], "--rollouts", str(R), "--repetitions", str(S), "--envs", str(a.envs),
+            "--workers", str(a.workers), "--out", str(out), "--quiet"], log)
+        outs.append(out)
+
+    # ---------------------------------------------------------- learning curves
+    curves_path = res_dir / "curves.json"
+    if not a.no_curves:
+        series: dict = {}
+
+        def steps_of(run: Path) -> list[int]:
+            return sorted(int(p.name[5:]) for p in (run / "checkpoints").glob("step_*") if p.is_dir())
+
+        dec_steps = steps_of(main_dir / "decoder_insert")
+        enc_steps = steps_of(main_dir / "encoder")
+        dec_total, enc_total = max(dec_steps), max(enc_steps)
+        for name, pol in (("QDP", "qdp"), ("QDP-A", "qdp-a"), ("DP3", "dp3"), ("BC", "bc")):
+            pts = []
+            run_steps = dec_steps if pol.startswith("qdp") else steps_of(main_dir / pol)
+            total = max(run_steps)
+            for st in run_steps:
+                frac = st / total
+                cmd = [QDP, "eval", "--policy", pol, "--policy-dir", str(main_dir), "--checkpoint-step", str(st),
+                       "--rollouts", str(CR), "--repetitions", "1", "--envs", str(a.envs), "--workers", str(a.workers),
+                       "--seed", "30000", "--name", f"{pol}-step{st}", "--quiet"]
+                if pol == "qdp":  # pair with the encoder checkpoint nearest the same training fraction
+                    est = min(enc_steps, key=lambda e: abs(e / enc_total - frac))
+                    cmd += ["--encoder-step", str(est)]
+                out = res_dir / "curves" / f"{pol}-step{st}.json"
+                sh(cmd + ["--out", str(out)], log)
+                r = json.loads(out.read_text())
+                pts.append({"training_step": st, "training_fraction": round(frac, 3), "per_skill": r["per_skill"],
+                            "task_success": r["task_success"]})
+            series[name] = pts
+        from qdp.evaluation.video import write_json_atomic
+
+        write_json_atomic(curves_path, {"schema": "qdp-curves", "schema_version": 1, "furniture": "one_leg",
+                                        "rollouts_per_point": CR, "series": series})
+
+    # ---------------------------------------------------------------- reports
+    sh([QDP, "report", "table", *map(str, outs), "--out", str(res_dir / "table.md"), "--readme", a.readme,
+        "--marker", f"eval-table-{tag}"], log)
+    if not a.no_curves:
+        sh([QDP, "report", "curves", str(curves_path), "--out", str(res_dir / "learning_curves.png")], log)
+    if "qdp" in rows:
+        sh([QDP, "report", "sankey", str(res_dir / "qdp.json"), "--out", str(res_dir / "sankey_qdp.png")], log)
+    from qdp.evaluation.video import write_json_atomic
+
+    write_json_atomic(res_dir / "run_log.json", {"command": "python benchmarks/paper_eval.py " + " ".join(sys.argv[1:]),
+                                                 "rollouts": R, "repetitions": S, "curve_rollouts": CR,
+                                                 "wall_time_s": round(time.perf_counter() - t0, 1), "steps": log})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
