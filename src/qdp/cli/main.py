@@ -110,11 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_render)
 
     from qdp.cli import eval as _eval
+    from qdp.cli import plan as _plan
     from qdp.cli import pointcloud as _pointcloud
     from qdp.cli import report as _report
     from qdp.cli import train as _train
 
     _eval.register(sub)
+    _plan.register(sub)
     _pointcloud.register(sub)
     _report.register(sub)
     _train.register(sub)
@@ -125,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ValueError, KeyError, IndexError) as e:
+    except (ValueError, KeyError, IndexError, FileNotFoundError) as e:
         print(f"qdp {args.command}: error: {e}", file=sys.stderr)
         return 2
     except RuntimeError as e:  # StoreError, MissingAssetError, rendering set-up

@@ -1,0 +1,363 @@
+"""VLM predictive control (VLM-PC): the paper's high-level planner (its Section IV-A).
+
+At the start the scene image is segmented, annotated with Set-of-Mark marks and the VLM names
+the primary component, the secondary components, the contact points and the gripper. After
+every executed skill the planner renders the current image, tracks the masks (ids stay), draws
+the marks and asks the VLM for the next skill from the current annotated image and the last
+``n`` interactions (past annotated images and the VLM's answers); the answer is parsed against
+the strict schema, grounded to furniture part and contact ids, and returned as a
+:class:`~qdp.assembly.skills.Query`. Variants: ``replan=False`` plans the whole sequence once
+from the first frame (*w/o VLM-PC*), ``use_marks=False`` shows the image without marks and
+takes pixel points as targets (*w/o marks*), ``history=0`` gives no interactions (*w/o history*).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from string import Template
+
+import numpy as np
+
+from qdp.assembly.furniture import FurnitureSpec
+from qdp.assembly.skills import NO_CONTACT, Query, Skill
+from qdp.planner import schema as S
+from qdp.planner.marks import Mark, MarkTracker, draw_marks, png_bytes, project
+from qdp.planner.segmenter import Segmenter, SimSegmenter
+from qdp.planner.vlm import VlmClient, VlmMessage, VlmRequest
+
+PROMPT_VERSION = "v1"
+
+
+def load_prompt(name: str, version: str = PROMPT_VERSION) -> Template:
+    """A prompt file ``prompts/<version>/<name>.txt`` of the package, as a ``string.Template``."""
+    try:
+        text = resources.files("qdp.planner").joinpath("prompts", version, f"{name}.txt").read_text()
+    except FileNotFoundError:
+        raise ValueError(f"no prompt {name!r} of version {version!r} in qdp/planner/prompts/") from None
+    return Template(text)
+
+
+class PlannerAnswerError(S.AnswerError):
+    """The VLM gave no acceptable answer within the retries; nothing was executed.
+
+    Attributes: ``answers`` (the rejected texts), ``errors`` (why each was rejected).
+    """
+
+    def __init__(self, kind: str, answers: list[str], errors: list[str]):
+        super().__init__(f"no valid {kind} answer after {len(answers)} tries; last error: {errors[-1]}")
+        self.answers, self.errors = answers, errors
+
+
+@dataclass
+class PlannerConfig:
+    """Settings of the high-level planner.
+
+    Attributes:
+        camera: camera whose image is annotated.
+        history: number ``n`` of past interactions given with each re-planning prompt.
+        use_marks: draw Set-of-Mark marks (else: the bare image, pixel-point targets).
+        replan: re-plan after every skill (VLM-PC); ``False`` plans once from the first frame.
+        max_answer_retries: re-asks after a rejected answer before giving up.
+        prompt_version: folder under ``qdp/planner/prompts/``.
+        point_snap_px: w/o marks, how far (px) a point may miss an object's mask and still name it.
+        hole_snap_px: w/o marks, how far (px) a point may be from a hole's projection.
+    """
+
+    camera: str = "front"
+    history: int = 3
+    use_marks: bool = True
+    replan: bool = True
+    max_answer_retries: int = 2
+    prompt_version: str = PROMPT_VERSION
+    point_snap_px: float = 6.0
+    hole_snap_px: float = 25.0
+
+    def __post_init__(self):
+        if self.history < 0:
+            raise ValueError(f"history must be >= 0, got {self.history}")
+        if self.max_answer_retries < 0:
+            raise ValueError(f"max_answer_retries must be >= 0, got {self.max_answer_retries}")
+
+
+@dataclass
+class PlanStep:
+    """One planner decision, for inspection (``qdp plan``) and for the history."""
+
+    step: int
+    kind: str
+    image: bytes                   # annotated PNG shown to the VLM
+    facts: dict
+    prompt: str
+    answer: str = ""
+    parsed: dict | None = None
+    query: Query | None = None
+    rejected: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+
+class VlmPlanner:
+    """The high-level policy: annotated images in, :class:`Query` out.
+
+    Args:
+        spec: the furniture (parts and contact points the queries index).
+        client: the VLM backend.
+        segmenter: instance segmentation (default: the simulator's).
+        config: :class:`PlannerConfig`.
+
+    Use: ``reset(frame, obs)`` at the start of an episode, then ``next_query(frame, obs)``
+    after every executed skill (``frame`` a :class:`~qdp.sim.cameras.CameraFrame` of
+    ``config.camera``, ``obs`` the environment observation, for the holes' poses and the
+    fixture's corner). ``next_query`` returns ``None`` when the planner says the task is done.
+    """
+
+    def __init__(self, spec: FurnitureSpec, client: VlmClient, segmenter: Segmenter | None = None,
+                 config: PlannerConfig | None = None):
+        self.spec, self.client = spec, client
+        self.segmenter = segmenter or SimSegmenter()
+        self.config = config or PlannerConfig()
+        self.tracker = MarkTracker()
+        v = self.config.prompt_version
+        self._p = {n: load_prompt(n, v) for n in
+                   ("system", "identify", "replan", "plan_once", "history_entry", "retry",
+                    "targets_marks", "targets_points")}
+        self.reset_state()
+
+    # ------------------------------------------------------------------ state
+    def reset_state(self) -> None:
+        self.tracker.reset()
+        self.steps: list[PlanStep] = []
+        self.history: list[PlanStep] = []
+        self.identification: S.Identification | None = None
+        self.ident_step: PlanStep | None = None
+        self.plan: list[Query] | None = None
+        self.marks: list[Mark] = []
+        self._t = 0
+
+    @property
+    def mode(self) -> str:
+        return "marks" if self.config.use_marks else "points"
+
+    # --------------------------------------------------------------- perception
+    def annotate(self, frame, obs: dict) -> tuple[list[Mark], np.ndarray, dict]:
+        """Segment, track and draw: (marks, annotated image ``(H, W, 3)``, facts)."""
+        segs = self.segmenter.segment(frame.rgb, frame.segmentation)
+        marks = self.tracker.update(segs, frame.depth, frame.intrinsics, frame.cam_to_world, obs["contacts"])
+        self.marks = marks
+        self._frame, self._obs = frame, obs
+        img = draw_marks(frame.rgb, marks, numbers=self.config.use_marks)
+        H, W = frame.rgb.shape[:2]
+        if self.config.use_marks:
+            facts = {"regions": [m.facts() for m in marks if m.kind == "region"],
+                     "holes": [m.facts() for m in marks if m.kind == "hole"]}
+        else:  # no ids; only what the bare image shows, in left-to-right order
+            regs = sorted((m for m in marks if m.kind == "region" and m.visible), key=lambda m: m.bbox[0])
+            holes = sorted((m for m in marks if m.kind == "hole" and m.visible and not m.covered),
+                           key=lambda m: m.pixel[0])
+            box = {m.id: [int(round((m.bbox[0] + m.bbox[2]) / 2)), int(round((m.bbox[1] + m.bbox[3]) / 2))] for m in regs}
+            fr = []
+            for m in regs:  # what a region touches, named by where it is (no ids)
+                f = m.facts(with_id=False)
+                f["touching"] = [box[t] for t in m.touching if t in box]
+                fr.append(f)
+            facts = {"regions": fr,
+                     "holes": [m.facts(with_id=False) for m in holes]}
+        facts["image_size"] = [W, H]
+        return marks, img, facts
+
+    def track(self, frame, obs: dict) -> list[Mark]:
+        """Follow the masks through a frame between decisions (no VLM call), so that ids stay
+        with their parts when several parts move before the next decision."""
+        return self.annotate(frame, obs)[0]
+
+    def _scene(self, obs: dict) -> dict:
+        return {"furniture": self.spec.name, "corner": [float(x) for x in np.asarray(obs["stabilize_target"])[:2]],
+                "table_z": 0.0, "n_legs": len(self.spec.targets), "n_contacts": self.spec.n_contacts}
+
+    def _context(self) -> S.AnswerContext:
+        W, H = self._frame.rgb.shape[1], self._frame.rgb.shape[0]
+        regions = frozenset(m.id for m in self.marks if m.kind == "region")
+        holes = frozenset(m.id for m in self.marks if m.kind == "hole")
+        comps = None
+        if self.identification is not None and self.mode == "marks":
+            comps = frozenset([self.identification.primary.mark] + [t.mark for t in self.identification.secondary])
+        return S.AnswerContext(self.mode, regions, holes, comps, (W, H))
+
+    def _system(self) -> VlmMessage:
+        W, H = self._frame.rgb.shape[1], self._frame.rgb.shape[0]
+        targets = self._p["targets_marks" if self.config.use_marks else "targets_points"].substitute(width=W, height=H)
+        text = self._p["system"].substitute(furniture=self.spec.name, n_contacts=self.spec.n_contacts,
+                                            n_legs=len(self.spec.targets), targets=targets.strip())
+        return VlmMessage("system", text)
+
+    # -------------------------------------------------------------- asking
+    def _ask(self, kind: str, messages: list[VlmMessage], facts: dict, parse, record: PlanStep):
+        ctx = self._context()
+        msgs = list(messages)
+        for attempt in range(self.config.max_answer_retries + 1):
+            text = self.client.complete(VlmRequest(kind, msgs, facts))
+            try:
+                parsed = parse(text, ctx)
+            except S.AnswerError as e:
+                record.rejected.append(text)
+                record.errors.append(str(e))
+                msgs = msgs + [VlmMessage("assistant", text),
+                               VlmMessage("user", self._p["retry"].substitute(error=str(e)))]
+                continue
+            record.answer = text
+            return parsed
+        raise PlannerAnswerError(kind, record.rejected, record.errors)
+
+    def reset(self, frame, obs: dict) -> S.Identification:
+        """Start an episode: initial annotation and component identification (and, without
+        VLM-PC, the whole plan)."""
+        self.reset_state()
+        _, img, facts = self.annotate(frame, obs)
+        png = png_bytes(img)
+        prompt = self._p["identify"].substitute()
+        rec = PlanStep(0, "identify", png, facts, prompt)
+        self.steps.append(rec)
+        req_facts = {"mode": self.mode, "scene": self._scene(obs), "current": facts, "history": [],
+                     "identification": None}
+        self.identification = self._ask("identify", [self._system(), VlmMessage("user", prompt, [png])],
+                                        req_facts, S.parse_identification, rec)
+        rec.parsed = self.identification.as_json()
+        self.ident_step = rec
+        if not self.config.replan:
+            prompt = self._p["plan_once"].substitute()
+            prec = PlanStep(0, "plan_once", png, facts, prompt)
+            self.steps.append(prec)
+            msgs = self._base_messages() + [VlmMessage("user", prompt, [png])]
+            req_facts = {**req_facts, "identification": rec.parsed}
+            def parse(text, ctx):
+                p = S.parse_plan(text, ctx)
+                return p, [self.ground(s) for s in p.steps]
+
+            plan, self.plan = self._ask("plan_once", msgs, req_facts, parse, prec)
+            prec.parsed = {"plan": [s.as_json() for s in plan.steps], "reasoning": plan.reasoning}
+        return self.identification
+
+    def _base_messages(self) -> list[VlmMessage]:
+        ir = self.ident_step
+        return [self._system(), VlmMessage("user", ir.prompt, [ir.image]), VlmMessage("assistant", ir.answer)]
+
+    def next_query(self, frame, obs: dict) -> Query | None:
+        """The next query after a skill was executed (or right after :meth:`reset`), or
+        ``None`` when the planner judges the task done. Raises :class:`PlannerAnswerError`
+        when no valid answer came (nothing is to be executed then)."""
+        if self.identification is None:
+            raise RuntimeError("call reset(frame, obs) at the start of the episode before next_query")
+        self._t += 1
+        if not self.config.replan:
+            q = self.plan.pop(0) if self.plan else None
+            if frame is not None:
+                _, img, facts = self.annotate(frame, obs)
+                self.steps.append(PlanStep(self._t, "planned", png_bytes(img), facts, "", query=q,
+                                           parsed=None if q is None else _query_json(q)))
+            return q
+        _, img, facts = self.annotate(frame, obs)
+        png = png_bytes(img)
+        n = self.config.history
+        past = self.history[-n:] if n > 0 else []
+        msgs = self._base_messages()
+        for h in past:
+            msgs.append(VlmMessage("user", self._p["history_entry"].substitute(step=h.step, ago=self._t - h.step), [h.image]))
+            msgs.append(VlmMessage("assistant", h.answer))
+        note = f", after {len(past)} earlier step(s) shown above" if past else " (no earlier steps are shown)"
+        prompt = self._p["replan"].substitute(step=self._t, history_note=note, states=", ".join(S.STATES))
+        msgs.append(VlmMessage("user", prompt, [png]))
+        rec = PlanStep(self._t, "replan", png, facts, prompt)
+        self.steps.append(rec)
+        req_facts = {"mode": self.mode, "scene": self._scene(obs), "current": facts,
+                     "history": [h.facts for h in past], "identification": self.ident_step.parsed}
+        def parse(text, ctx):  # grounding is part of accepting an answer
+            a = S.parse_step(text, ctx)
+            return a, (None if a.skill == "done" else self.ground(a))
+
+        ans, q = self._ask("replan", msgs, req_facts, parse, rec)
+        rec.parsed = ans.as_json()
+        rec.query = q
+        self._predict(ans, q, obs)
+        self.history.append(rec)
+        return q
+
+    def _predict(self, ans: S.StepAnswer, q: Query | None, obs: dict) -> None:
+        """Tell the tracker where the commanded skill will take its part: an inserted leg to
+        its hole, the stabilized tabletop to the fixture corner (legs are identical, so without
+        this prior a leg carried far could take another leg's id)."""
+        if q is None or q.skill not in (Skill.INSERT, Skill.STABILIZE):
+            return
+        m = self._region_at(ans.part)
+        if q.skill == Skill.INSERT:
+            h = next(x for x in self.marks if x.kind == "hole" and x.contact == q.contact)
+            self.tracker.predict(m.id, h.centroid + [0.0, 0.0, 0.04])
+        else:
+            c = np.asarray(obs["stabilize_target"])[:2]
+            self.tracker.predict(m.id, [c[0], c[1], m.centroid[2]])
+
+    # -------------------------------------------------------------- grounding
+    def ground(self, ans: S.StepAnswer) -> Query:
+        """Turn a parsed answer into a :class:`Query` of part and contact ids.
+
+        Raises :class:`~qdp.planner.schema.AnswerError` when a target names nothing usable
+        (the robot, a point on no object); such an answer is never executed."""
+        skill = Skill.parse(ans.skill)
+        part = self._ground_part(ans.part)
+        contact = NO_CONTACT if ans.contact is None else self._ground_contact(ans.contact)
+        return Query(skill, part, contact)
+
+    def _region_at(self, t: S.Target) -> Mark:
+        regions = [m for m in self.marks if m.kind == "region"]
+        if t.mark is not None:
+            return next(m for m in regions if m.id == t.mark)
+        u, v = t.point
+        best = None
+        for m in regions:
+            if not m.visible:
+                continue
+            if m.mask[v, u]:
+                return m
+            vv, uu = np.nonzero(m.mask)
+            d = float(np.sqrt(((uu - u) ** 2 + (vv - v) ** 2).min()))
+            if d <= self.config.point_snap_px and (best is None or d < best[0]):
+                best = (d, m)
+        if best is None:
+            raise S.AnswerError(f"point {[u, v]} is on no object")
+        return best[1]
+
+    def _ground_part(self, t: S.Target) -> int:
+        m = self._region_at(t)
+        P = self.spec.n_parts
+        if m.label is not None:
+            if not 1 <= m.label <= P:
+                raise S.AnswerError(f"{t.as_json()} is the robot, not a furniture part")
+            return m.label - 1
+        return ground_by_pose(m, np.asarray(self._obs["parts"])[:, :3])
+
+    def _ground_contact(self, t: S.Target) -> int:
+        holes = [m for m in self.marks if m.kind == "hole"]
+        if t.mark is not None:
+            return next(m.contact for m in holes if m.id == t.mark)
+        u, v = t.point
+        d = [float(np.hypot(h.pixel[0] - u, h.pixel[1] - v)) for h in holes]
+        k = int(np.argmin(d))
+        if d[k] > self.config.hole_snap_px:
+            raise S.AnswerError(f"point {[u, v]} is near no contact point")
+        return holes[k].contact
+
+
+def ground_by_pose(mark: Mark, part_positions: np.ndarray, max_dist: float = 0.06) -> int:
+    """Part id of a mark without a source label (SAM 2): the part whose position ``(P, 3)``
+    (world, m) is nearest the mark's 3-D centroid, within ``max_dist``."""
+    d = np.linalg.norm(np.asarray(part_positions)[:, :3] - mark.centroid, axis=1)
+    k = int(np.argmin(d))
+    if d[k] > max_dist:
+        raise S.AnswerError(f"mark {mark.id} is {d[k]:.3f} m from the nearest part; not a furniture part")
+    return k
+
+
+def _query_json(q: Query) -> dict:
+    return {"skill": Skill(q.skill).name.lower(), "part": int(q.part), "contact": int(q.contact)}
+
+
+__all__ = ["PlanStep", "PlannerAnswerError", "PlannerConfig", "VlmPlanner", "ground_by_pose", "load_prompt", "project"]
