@@ -436,8 +436,11 @@ def plot_results(results: dict, path: str | Path) -> Path:
             d.line([x0, y, x1, y], fill=(225, 225, 225))
             d.text((x0 - 40, y - 8), f"{t / 10:.1f}", fill="black", font=fs)
         d.text((x0, y0 - 28), title, fill="black", font=f)
-        d.text((x0 - 45, y0 - 28 + 0), "", fill="black", font=fs)
-        d.text((x0 - 55, (y0 + y1) / 2 - 60), "\n".join(ylabel), fill="black", font=fs)
+        tw = int(d.textlength(ylabel, font=fs)) + 4
+        lab = Image.new("RGB", (tw, 20), "white")
+        ImageDraw.Draw(lab).text((2, 2), ylabel, fill="black", font=fs)
+        lab = lab.rotate(90, expand=True)
+        img.paste(lab, (int(x0 - 70), int((y0 + y1) / 2 - tw / 2)))
 
     # (a) stacked bars
     x0, y0, x1, y1 = 90, 80, 820, 460
