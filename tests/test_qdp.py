@@ -282,3 +282,20 @@ def test_without_query_the_encoder_estimates_every_part_and_reads_out_the_querie
     assert torch.allclose(raw.unnormalize(torch.cat([part1, torch.zeros(3 + enc.rot_dim)]))[:3], out["part_pos"][0], atol=1e-5)
     # a different query reads a different slot of the same joint estimate
     assert not torch.allclose(out["part_pos"][0], out["part_pos"][1])
+
+
+def test_refinement_stage_trains_and_corrects_around_the_coarse_estimate(small_store, tmp_path):
+    from qdp.policies.qdp.encoder import nearest_points
+    from qdp.policies.qdp.train import train_encoder
+
+    pts = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [0.1, 0, 0], [5.0, 0, 0]]])
+    near = nearest_points(pts, torch.tensor([[0.0, 0, 0]]), 2)
+    assert sorted(near[0, :, 0].tolist()) == [0.0, 0.1]
+    assert nearest_points(pts, torch.zeros(1, 3), 6).shape == (1, 6, 3)  # fewer points: repeated
+    cfg = override(TINY.encoder, refine=True, refine_points=16)
+    res = train_encoder(small_store, tmp_path / "enc", cfg, TINY.encoder_train, progress=False)
+    assert np.isfinite(res.final_train["loss"]) and "coarse_part_pos_mm" in res.final_train
+    enc = load_model(tmp_path / "enc")
+    assert enc.refiner is not None
+    out = enc.estimate(torch.rand(2, cfg.n_points, 3), torch.rand(2, 10), torch.tensor([[2, 1, 0], [1, 2, -1]]))
+    assert out["part_pos"].shape == (2, 3) and out["part_rot"].shape == (2, enc.rot_dim)

@@ -24,7 +24,9 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     from qdp.policies.qdp.train import train_encoder
 
     p = get_preset(args.preset)
-    cfg = override(p.encoder, rotation=args.rotation, n_points=args.points, query=False if args.no_query else None)
+    cfg = override(p.encoder, rotation=args.rotation, n_points=args.points, query=False if args.no_query else None,
+                   frame=args.frame, pool=args.pool,
+                   refine=True if args.refine else (False if args.no_refine else None))
     res = train_encoder(args.store, Path(args.out) / "encoder", cfg, override(p.encoder_train, **_overrides(args)),
                         resume=not args.no_resume, progress=not args.quiet)
     print(json.dumps(res.__dict__, indent=1))
@@ -86,6 +88,11 @@ def register(sub) -> None:
     e = tsub.add_parser("encoder", help="the query-centric encoder (all skills, synthetic clouds)")
     common(e)
     e.add_argument("--points", type=int, default=None, help="points per cloud (default: preset's)")
+    e.add_argument("--frame", default=None, choices=["world", "ee"],
+                   help="regress in the world frame (paper) or relative to the end-effector")
+    e.add_argument("--pool", default=None, choices=["max", "maxmean"], help="PointNet pooling (default: preset's)")
+    e.add_argument("--refine", action="store_true", help="add the local refinement stage")
+    e.add_argument("--no-refine", action="store_true", help="without the local refinement stage (the paper's encoder)")
     e.add_argument("--no-query", action="store_true",
                    help="the w/o query ablation: estimate all parts jointly, read out the queried one")
     e.set_defaults(func=_cmd_encoder)

@@ -18,25 +18,38 @@ class EncoderConfig:
 
     n_points: points per cloud. table: include the work-table surface in the cloud (off, as in
     the paper: parts and gripper only; real-rig clouds remove the ground plane). pointnet_dims: per-point layer widths; point_feat: projected
-    cloud feature. embed_dim: size of each of the skill / part / contact embeddings. ee_dim:
+    cloud feature; pool: ``max`` (PointNet) or ``maxmean`` (:class:`qdp.models.PointNet`). embed_dim: size of each of the skill / part / contact embeddings. ee_dim:
     width of the end-effector layer. fusion_dims, dropout: the fusion MLP. rotation: ``rotinv``
     (two angles, :mod:`qdp.policies.qdp.states`) or ``quat`` (the w/o rot-inv ablation).
     alpha, beta, gamma: weights of the part-position, part-rotation and contact-position terms
     (on normalised targets). query: the query-centric structure; ``False`` is the w/o query
     ablation (no query embeddings: the states of all parts and contacts are estimated jointly
-    and the queried part's and contact's slots are read out).
+    and the queried part's and contact's slots are read out). frame: ``world`` (the paper) or
+    ``ee`` (cloud and positions relative to the end-effector position). refine: a second,
+    local stage (:class:`qdp.policies.qdp.encoder.Refiner`): the ``refine_points`` points
+    nearest each coarse estimate, centred on it and scaled by ``refine_scale`` (m), go through a
+    small PointNet that regresses the correction; while training the crop centre is jittered by
+    ``refine_center_noise`` (m) so the stage learns to correct realistic first-stage errors.
     """
 
     n_points: int = 1024
     table: bool = False
     pointnet_dims: tuple[int, ...] = (64, 128, 256)
     point_feat: int = 256
+    pool: str = "max"
     embed_dim: int = 32
     ee_dim: int = 64
     fusion_dims: tuple[int, ...] = (256, 256)
     dropout: float = 0.1
     rotation: str = "rotinv"
     query: bool = True
+    frame: str = "world"
+    refine: bool = False
+    refine_points: int = 128
+    refine_dims: tuple[int, ...] = (64, 128)
+    refine_feat: int = 128
+    refine_scale: float = 0.05
+    refine_center_noise: float = 0.005
     alpha: float = 1.0
     beta: float = 0.5
     gamma: float = 1.0

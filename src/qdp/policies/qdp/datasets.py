@@ -111,11 +111,16 @@ class EncoderDataset(Dataset):
             "all_contact_pos": self.all_contact_pos[i],
         }
 
-    def fit_normalizers(self, n_clouds: int = 256, seed: int = 0) -> dict[str, Normalizer]:
+    def fit_normalizers(self, n_clouds: int = 256, seed: int = 0, frame: str = "world") -> dict[str, Normalizer]:
+        """Min-max statistics of the clouds, end-effector states and targets, in ``frame``
+        (``ee``: points and positions relative to the end-effector position)."""
+        if frame not in ("world", "ee"):
+            raise ValueError(f"unknown encoder frame {frame!r}; choose 'world' or 'ee'")
         rng = np.random.default_rng(seed)
         idx = rng.choice(len(self), size=min(n_clouds, len(self)), replace=False)
-        pts = np.concatenate([self.cloud(int(i), rng) for i in idx])
-        tgt = np.concatenate([self.targets["part_pos"], self.targets["part_rot"], self.targets["contact_pos"]], -1)
+        o = self.ee[:, :3] if frame == "ee" else np.zeros_like(self.ee[:, :3])
+        pts = np.concatenate([self.cloud(int(i), rng) - o[int(i)] for i in idx])
+        tgt = np.concatenate([self.targets["part_pos"] - o, self.targets["part_rot"], self.targets["contact_pos"] - o], -1)
         # contacts of queries without one are zeros: fit their range on queries that have one
         has = self.targets["contact_mask"] > 0
         if has.any():

@@ -14,6 +14,7 @@ from dataclasses import asdict
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import Normalizer, PointNet
@@ -32,7 +33,7 @@ class EncoderNet(nn.Module):
         super().__init__()
         self.n_skills, self.n_parts, self.n_contacts = n_skills, n_parts, n_contacts
         self.query = cfg.query
-        self.pointnet = PointNet(3, cfg.pointnet_dims, cfg.point_feat, norm="layer")
+        self.pointnet = PointNet(3, cfg.pointnet_dims, cfg.point_feat, norm="layer", pool=cfg.pool)
         e = cfg.embed_dim
         self.skill_emb = nn.Embedding(n_skills, e)
         self.part_emb = nn.Embedding(n_parts, e)
@@ -57,6 +58,63 @@ class EncoderNet(nn.Module):
         return self.head(self.fusion(torch.cat(feats, dim=-1)))
 
 
+def _mlp(d: int, dims: tuple[int, ...], out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in dims:
+        layers += [nn.Linear(d, h), nn.ReLU()]
+        d = h
+    return nn.Sequential(*layers, nn.Linear(d, out))
+
+
+def nearest_points(points: torch.Tensor, centre: torch.Tensor, k: int) -> torch.Tensor:
+    """``points (B, N, 3)``, ``centre (B, 3)`` -> the ``k`` points nearest the centre ``(B, k, 3)``
+    (repeated when ``N < k``)."""
+    d = (points - centre[:, None]).square().sum(-1)
+    k_eff = min(k, points.shape[1])
+    idx = d.topk(k_eff, dim=1, largest=False).indices
+    if k_eff < k:
+        idx = idx[:, torch.arange(k, device=idx.device) % k_eff]
+    return torch.gather(points, 1, idx[..., None].expand(-1, -1, 3))
+
+
+class Refiner(nn.Module):
+    """Second, local stage of the encoder (our addition to the paper's design).
+
+    A max-pooled global feature of a 1024-point cloud places a part only to about the point
+    spacing (several mm), while insertion has 1.5 mm of clearance. So around each coarse estimate
+    — the queried part's and the contact point's — the ``refine_points`` nearest points are taken,
+    expressed relative to that estimate in units of ``refine_scale``, and a small PointNet (max and
+    mean pooling) with the query embeddings (and, for the part, the end-effector relative to it)
+    regresses the correction of the position (and the part's rotation).
+    """
+
+    def __init__(self, cfg: EncoderConfig, n_skills: int, n_parts: int, n_contacts: int, rot: int):
+        super().__init__()
+        e = cfg.embed_dim
+        self.cfg = cfg
+        self.skill_emb = nn.Embedding(n_skills, e)
+        self.part_emb = nn.Embedding(n_parts, e)
+        self.contact_emb = nn.Embedding(n_contacts + 1, e)
+        self.part_net = PointNet(3, cfg.refine_dims, cfg.refine_feat, norm="layer", pool="maxmean")
+        self.contact_net = PointNet(3, cfg.refine_dims, cfg.refine_feat, norm="layer", pool="maxmean")
+        self.part_head = _mlp(cfg.refine_feat + 3 * e + EE_DIM, (128,), 3 + rot)
+        self.contact_head = _mlp(cfg.refine_feat + 3 * e, (128,), 3)
+        self.n_contacts = n_contacts
+
+    def forward(self, points, ee, query, part_c, contact_c):
+        """Raw metres in; returns ``d_part (B, 3)`` m, ``rot_delta (B, rot)`` (normalised units),
+        ``d_contact (B, 3)`` m."""
+        s = self.cfg.refine_scale
+        contact = torch.where(query[:, 2] < 0, torch.full_like(query[:, 2], self.n_contacts), query[:, 2])
+        q = torch.cat([self.skill_emb(query[:, 0]), self.part_emb(query[:, 1]), self.contact_emb(contact)], -1)
+        loc_p = (nearest_points(points, part_c, self.cfg.refine_points) - part_c[:, None]) / s
+        loc_c = (nearest_points(points, contact_c, self.cfg.refine_points) - contact_c[:, None]) / s
+        ee_rel = torch.cat([(ee[:, :3] - part_c) / s, ee[:, 3:]], -1)
+        yp = self.part_head(torch.cat([self.part_net(loc_p), q, ee_rel], -1))
+        yc = self.contact_head(torch.cat([self.contact_net(loc_c), q], -1))
+        return yp[:, :3] * s * 0.2, yp[:, 3:], yc * s * 0.2
+
+
 class QueryCentricEncoder(nn.Module):
     """The encoder with its normalisers (kept outside the network, saved with checkpoints).
 
@@ -71,6 +129,7 @@ class QueryCentricEncoder(nn.Module):
         self.cfg = cfg
         self.net = EncoderNet(cfg, n_skills, n_parts, n_contacts)
         self.rot_dim = rot_dim(cfg.rotation)
+        self.refiner = Refiner(cfg, n_skills, n_parts, n_contacts, self.rot_dim) if cfg.refine else None
         missing = {"points", "ee", "target"} - set(normalizers)
         if missing:
             raise ValueError(f"encoder normalisers missing {sorted(missing)}")
@@ -130,7 +189,25 @@ class QueryCentricEncoder(nn.Module):
         e_c = ((pred[:, P * (3 + r):].view(-1, C, 3) - contacts) ** 2 * w[3 + r:]).sum(-1).mean(-1)
         return (e_p + e_c).mean()
 
+    def to_frame(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """In the ``ee`` frame, points and positions are taken relative to the end-effector
+        position (rotation stays in the world frame): the network then regresses offsets from
+        the hand, which a max-pooled feature localises far better than absolute coordinates."""
+        if self.cfg.frame == "world":
+            return batch
+        o = batch["ee"][:, :3]
+        out = dict(batch)
+        out["points"] = batch["points"] - o[:, None]
+        for k in ("part_pos", "contact_pos"):
+            if k in batch:
+                out[k] = batch[k] - o
+        for k in ("all_part_pos", "all_contact_pos"):
+            if k in batch:
+                out[k] = batch[k] - o[:, None]
+        return out
+
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        batch = self.to_frame(batch)
         raw = self._net(batch["points"], batch["ee"], batch["query"])
         pred = self._select(raw, batch["query"].long())
         target = self.normalizers["target"].normalize(
@@ -138,12 +215,43 @@ class QueryCentricEncoder(nn.Module):
         err = (pred - target) ** 2 * self.loss_weights
         err[:, -3:] = err[:, -3:] * batch["contact_mask"][:, None]
         loss = err.sum(-1).mean() if self.cfg.query else self._joint_loss(raw, batch)
+        coarse = self.split(self.normalizers["target"].unnormalize(pred))
+        out = coarse
+        metrics = {}
+        if self.refiner is not None:
+            out = self._refine(batch["points"], batch["ee"], batch["query"].long(), pred, coarse)
+            s = 0.01  # refinement loss on positions in cm, Huber (linear beyond 1 cm)
+            w = self.loss_weights
+            m = batch["contact_mask"]
+            rot_t = target[:, 3:3 + self.rot_dim]
+
+            def huber(x):
+                return F.smooth_l1_loss(x, torch.zeros_like(x), reduction="none", beta=1.0).sum(-1)
+
+            l2 = (w[0] * huber((out["part_pos"] - batch["part_pos"]) / s)
+                  + w[3] * (out["_rot_n"] - rot_t).square().sum(-1)
+                  + w[-1] * huber((out["contact_pos"] - batch["contact_pos"]) / s) * m)
+            loss = loss + l2.mean()
+            with torch.no_grad():
+                metrics["coarse_part_pos_mm"] = float((coarse["part_pos"] - batch["part_pos"]).norm(dim=-1).mean() * 1000)
         with torch.no_grad():
-            out = self.split(self.normalizers["target"].unnormalize(pred))
             pos_mm = (out["part_pos"] - batch["part_pos"]).norm(dim=-1).mean() * 1000
             m = batch["contact_mask"]
             c_mm = ((out["contact_pos"] - batch["contact_pos"]).norm(dim=-1) * m).sum() / m.sum().clamp_min(1) * 1000
-        return loss, {"loss": loss.item(), "part_pos_mm": float(pos_mm), "contact_pos_mm": float(c_mm)}
+        return loss, {"loss": loss.item(), "part_pos_mm": float(pos_mm), "contact_pos_mm": float(c_mm), **metrics}
+
+    def _refine(self, points, ee, query, pred_n, coarse) -> dict[str, torch.Tensor]:
+        """Second stage around the (detached, while training jittered) coarse estimates."""
+        pc, cc = coarse["part_pos"].detach(), coarse["contact_pos"].detach()
+        if self.training and self.cfg.refine_center_noise > 0:
+            pc = pc + torch.randn_like(pc) * self.cfg.refine_center_noise
+            cc = cc + torch.randn_like(cc) * self.cfg.refine_center_noise
+        dp, drot, dc = self.refiner(points, ee, query, pc, cc)
+        r = self.rot_dim
+        rot_n = pred_n[:, 3:3 + r].detach() + drot
+        nz = self.normalizers["target"]
+        rot = (rot_n - nz.offset[3:3 + r].to(rot_n)) / nz.scale[3:3 + r].to(rot_n)
+        return {"part_pos": pc + dp, "part_rot": rot, "contact_pos": cc + dc, "_rot_n": rot_n}
 
     def split(self, y: torch.Tensor) -> dict[str, torch.Tensor]:
         r = self.rot_dim
@@ -152,5 +260,13 @@ class QueryCentricEncoder(nn.Module):
     @torch.no_grad()
     def estimate(self, points: torch.Tensor, ee: torch.Tensor, query: torch.Tensor) -> dict[str, torch.Tensor]:
         """Estimated ``part_pos (B, 3)`` m, ``part_rot (B, rot_dim)``, ``contact_pos (B, 3)`` m."""
-        y = self._select(self._net(points, ee, query), query.long())
-        return self.split(self.normalizers["target"].unnormalize(y))
+        b = self.to_frame({"points": points, "ee": ee})
+        y = self._select(self._net(b["points"], ee, query), query.long())
+        out = self.split(self.normalizers["target"].unnormalize(y))
+        if self.refiner is not None:
+            out = self._refine(b["points"], ee, query.long(), y, out)
+            out.pop("_rot_n")
+        if self.cfg.frame == "ee":
+            out["part_pos"] = out["part_pos"] + ee[:, :3]
+            out["contact_pos"] = out["contact_pos"] + ee[:, :3]
+        return out

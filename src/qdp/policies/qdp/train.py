@@ -49,7 +49,7 @@ def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, t
     aug = cloud_augment()
     train_ds = EncoderDataset(store, comp, cfg.rotation, tr, cfg.screw_cap, augment=aug, seed=tcfg.seed)
     val_ds = EncoderDataset(store, comp, cfg.rotation, va, cfg.screw_cap, seed=tcfg.seed + 1) if va.any() else None
-    model = QueryCentricEncoder(cfg, len(Skill), spec.n_parts, spec.n_contacts, train_ds.fit_normalizers(seed=tcfg.seed))
+    model = QueryCentricEncoder(cfg, len(Skill), spec.n_parts, spec.n_contacts, train_ds.fit_normalizers(seed=tcfg.seed, frame=cfg.frame))
     meta = {"furniture": spec.name, "store": str(store_path), "store_episodes": store.n_episodes,
             "cloud": "synthetic"}
     return train(model, train_ds, val_ds, tcfg, out, resume=resume, progress=progress, extra_meta=meta)

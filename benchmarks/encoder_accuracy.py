@@ -1,0 +1,136 @@
+"""Accuracy of the query-centric encoder on held-out demonstration episodes, per skill: the
+queried part's position error (mm) and rotation error (degrees) and the contact point's position
+error (mm), on synthetic clouds (what it was trained on) and on clouds rendered from the
+simulator's four depth cameras through the real-rig pipeline (the sim-to-real measure).
+
+Held-out episodes are the validation split of the encoder's own training run. Rotation error in
+the rotation-invariant form: for a leg, the angle between the estimated and the true leg axis;
+for the tabletop, the in-plane heading error modulo its quarter-turn symmetry. In the quaternion
+form: the geodesic angle between the rotations.
+
+    python benchmarks/encoder_accuracy.py --policy runs/qdp_cpu --store data/one_leg_med.zarr \
+        --out results/encoder_accuracy_one_leg_med.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+SKILLS = ["stabilize", "grasp", "insert", "screw"]
+
+
+def swing_axis(r: np.ndarray) -> np.ndarray:
+    """Leg axis (unit, world) from the 2-D swing rotation vector ``(rx, ry)``."""
+    v = np.array([r[0], r[1], 0.0])
+    th = np.linalg.norm(v)
+    if th < 1e-12:
+        return np.array([0.0, 0.0, 1.0])
+    k = v / th
+    z = np.array([0.0, 0.0, 1.0])
+    return z * np.cos(th) + np.cross(k, z) * np.sin(th) + k * np.dot(k, z) * (1 - np.cos(th))
+
+
+def rot_error_deg(spec, part: int, est: np.ndarray, true: np.ndarray, mode: str) -> float:
+    from qdp.assembly.furniture import PartKind
+    from qdp.assembly.transforms import quat_to_mat, rotation_angle
+
+    if mode == "quat":
+        return float(np.degrees(rotation_angle(quat_to_mat(est).T @ quat_to_mat(true))))
+    if spec.parts[part].kind == PartKind.TABLETOP:
+        n = spec.parts[part].symmetry
+        d = np.arctan2(est[1] * true[0] - est[0] * true[1], est[0] * true[0] + est[1] * true[1]) / n
+        return float(abs(np.degrees(d)))
+    a, b = swing_axis(est), swing_axis(true)
+    return float(np.degrees(np.arccos(np.clip(np.dot(a, b), -1, 1))))
+
+
+def stats(x: list[float]) -> dict:
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) == 0:
+        return {}
+    return {"median": round(float(np.median(x)), 2), "mean": round(float(x.mean()), 2),
+            "p90": round(float(np.percentile(x, 90)), 2), "n": int(len(x))}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="runs/qdp_cpu", help="folder holding encoder/")
+    ap.add_argument("--store", default="data/one_leg_med.zarr")
+    ap.add_argument("--samples", type=int, default=200, help="synthetic-cloud samples per skill")
+    ap.add_argument("--rendered-samples", type=int, default=25, help="rendered-cloud samples per skill")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+
+    from qdp.data.sampler import segments, split_episodes
+    from qdp.data.store import DemoStore
+    from qdp.perception.rendered import RenderedCloud
+    from qdp.perception.synthetic import SyntheticCloud
+    from qdp.policies.qdp.datasets import store_furniture
+    from qdp.policies.qdp.io import load_model
+    from qdp.policies.qdp.states import ee_state, queried_targets
+    from qdp.sim.env import AssemblyEnv
+
+    enc = load_model(Path(a.policy) / "encoder")
+    run_cfg = json.loads((Path(a.policy) / "encoder" / "config.json").read_text())
+    tcfg = run_cfg["train"]
+    mode = enc.cfg.rotation
+    store = DemoStore(a.store)
+    spec = store_furniture(store)
+    held = split_episodes(store.n_episodes, tcfg["val_ratio"], tcfg["seed"])
+    q = store.step_array("query").astype(np.int64)
+    arr = {k: store.step_array(k) for k in ("part_poses", "contact_poses", "ee_pos", "ee_quat", "gripper_width",
+                                            "sim_state")}
+    rng = np.random.default_rng(a.seed)
+    synth = SyntheticCloud(spec, n_points=enc.cfg.n_points, table=enc.cfg.table, seed=a.seed + 1)
+    env = AssemblyEnv(furniture=spec.name)
+    env.reset(seed=0)
+    rend = RenderedCloud(env, n_points=enc.cfg.n_points, remove_plane=not enc.cfg.table)
+    out = {"command": "python benchmarks/encoder_accuracy.py " + " ".join(sys.argv[1:]), "store": a.store,
+           "held_out_episodes": int(held.sum()), "rotation": mode, "n_points": enc.cfg.n_points, "per_skill": {}}
+    t0 = time.perf_counter()
+    for sk_id, sk in enumerate(SKILLS):
+        segs = segments(store.episode_ends, q[:, 0], sk_id, None, held)
+        steps = np.concatenate([np.arange(s, e) for s, e in segs])
+        row = {}
+        for source, n in (("synthetic", a.samples), ("rendered", a.rendered_samples)):
+            pick = rng.choice(steps, size=min(n, len(steps)), replace=False)
+            errs = {"part_pos_mm": [], "part_rot_deg": [], "contact_pos_mm": []}
+            for t in pick:
+                w = max(float(arr["gripper_width"][t, 0]), 0.0)
+                if source == "synthetic":
+                    pts = synth.compose(arr["part_poses"][t], arr["ee_pos"][t], arr["ee_quat"][t], w, rng=rng).points
+                else:
+                    env.set_state(arr["sim_state"][t])
+                    pts = rend.cloud().points
+                ee = ee_state(arr["ee_pos"][t], arr["ee_quat"][t], np.array([w]))
+                est = enc.estimate(torch.from_numpy(np.asarray(pts, np.float32))[None],
+                                   torch.as_tensor(ee, dtype=torch.float32)[None], torch.as_tensor(q[t])[None])
+                est = {k: v[0].numpy().astype(np.float64) for k, v in est.items()}
+                tg = queried_targets(spec, q[t], arr["part_poses"][t], arr["contact_poses"][t], mode)
+                errs["part_pos_mm"].append(1000 * np.linalg.norm(est["part_pos"] - tg["part_pos"]))
+                errs["part_rot_deg"].append(rot_error_deg(spec, int(q[t, 1]), est["part_rot"], tg["part_rot"], mode))
+                if q[t, 2] >= 0:
+                    errs["contact_pos_mm"].append(1000 * np.linalg.norm(est["contact_pos"] - tg["contact_pos"]))
+            row[source] = {k: stats(v) for k, v in errs.items()}
+        out["per_skill"][sk] = row
+        print(sk, json.dumps(row))
+    out["wall_time_s"] = round(time.perf_counter() - t0, 1)
+    env.close()
+    if a.out:
+        from qdp.evaluation.video import write_json_atomic
+
+        write_json_atomic(a.out, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
