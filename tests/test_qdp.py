@@ -290,7 +290,7 @@ def test_refinement_stage_trains_and_corrects_around_the_coarse_estimate(small_s
 
     pts = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [0.1, 0, 0], [5.0, 0, 0]]])
     near = nearest_points(pts, torch.tensor([[0.0, 0, 0]]), 2)
-    assert sorted(near[0, :, 0].tolist()) == [0.0, 0.1]
+    assert np.allclose(sorted(near[0, :, 0].tolist()), [0.0, 0.1])
     assert nearest_points(pts, torch.zeros(1, 3), 6).shape == (1, 6, 3)  # fewer points: repeated
     cfg = override(TINY.encoder, refine=True, refine_points=16)
     res = train_encoder(small_store, tmp_path / "enc", cfg, TINY.encoder_train, progress=False)
