@@ -70,3 +70,26 @@ def test_order_breakdown_starts_with_three_legs_in_and_skips_stabilize(tmp_path)
     assert res["skills"] == ["grasp", "insert", "screw"] and res["per_skill"]["stabilize"]["mean"] is None
     ep = res["episodes"][0]
     assert [o["skill"] for o in ep["outcomes"]][0] == "grasp"
+
+
+def test_learned_policies_run_through_the_harness_with_diagnostics(small_store, tmp_path):
+    """QDP (estimated states) and QDP-A rows from tiny models: results are JSON, failures carry a cause."""
+    from qdp.policies.qdp.config import get_preset
+    from qdp.policies.qdp.train import train_decoder, train_encoder
+
+    tiny = get_preset("tiny")
+    root = tmp_path / "policy"
+    train_encoder(small_store, root / "encoder", tiny.encoder, tiny.encoder_train, progress=False)
+    for s in ("stabilize", "grasp", "insert", "screw"):
+        train_decoder(small_store, s, root / f"decoder_{s}", tiny.decoder, tiny.decoder_train, progress=False)
+    for pol in ("qdp", "qdp-a"):
+        res = evaluate(_cfg(policy=pol, policy_dir=str(root), rollouts=1, repetitions=1), tmp_path / f"{pol}.json",
+                       progress=False)
+        json.loads((tmp_path / f"{pol}.json").read_text())
+        o = res["episodes"][0]["outcomes"][0]
+        assert o["skill"] == "stabilize" and not o["success"]  # two training steps do not stabilize
+        assert o["cause"] in ("pose_estimation", "manipulation")
+        if pol == "qdp":
+            assert o["est_error_mm"]["part_pos"] > 0
+        else:
+            assert o["est_error_mm"] is None

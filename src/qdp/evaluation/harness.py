@@ -165,6 +165,13 @@ def _kicker(cfg: EvalConfig, base: str):
     return before_step
 
 
+def _plain(x):
+    """JSON for numpy scalars that slip into results (bools, ints, floats)."""
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"{type(x).__name__} is not JSON serializable")
+
+
 def _worker(args) -> int:
     cfg_d, seeds, part = args
     import torch
@@ -185,7 +192,7 @@ def _worker(args) -> int:
         def record(res):
             d = res.as_dict()
             d["repetition"] = rep_of[res.seed]
-            f.write(json.dumps(d) + "\n")
+            f.write(json.dumps(d, default=_plain) + "\n")
             f.flush()
 
         run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),

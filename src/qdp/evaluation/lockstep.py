@@ -109,8 +109,9 @@ def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], ob
         q = r.queries[r.k]
         ok = (not r.result.sim_unstable) and skill_succeeded(spec, r.obs, q)
         diag = batched.skill_diagnostics(e) if batched is not None and hasattr(batched, "skill_diagnostics") else None
-        r.result.outcomes.append(SkillOutcome(Skill(q.skill).name.lower(), q.part, q.contact, bool(ok), r.steps,
-                                              policy_done, failure_cause(ok, r.result.sim_unstable, diag), diag))
+        r.result.outcomes.append(SkillOutcome(Skill(q.skill).name.lower(), int(q.part), int(q.contact), bool(ok),
+                                              int(r.steps), bool(policy_done),
+                                              failure_cause(ok, r.result.sim_unstable, diag), diag))
         r.result.steps += r.steps
         r.k, r.steps = r.k + 1, 0
         if not ok or r.k >= len(r.queries):

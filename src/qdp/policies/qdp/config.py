@@ -1,6 +1,7 @@
 """Typed configurations of QDP's low level, with named presets.
 
-``cpu``: sized so the encoder and all four decoders train in well under two hours on 2 cores and
+``cpu``: with the encoder's local refinement stage (``--no-refine`` gives the paper's encoder),
+sized so the encoder and all four decoders train in well under two hours on 2 cores and
 one action chunk (encoder + DDIM decoder) takes about 25 ms at batch 1 on a laptop CPU.
 ``paper``: the sizes of the paper and Diffusion Policy (4096 points, U-Net (256, 512, 1024)),
 for a GPU.
@@ -115,7 +116,7 @@ class Preset:
 
 PRESETS: dict[str, Preset] = {
     "cpu": Preset(
-        encoder=EncoderConfig(),
+        encoder=EncoderConfig(refine=True),
         decoder=DecoderConfig(),
         encoder_train=TrainConfig(steps=4000, batch_size=32, lr=1e-3, warmup_steps=200, threads=1),
         decoder_train=TrainConfig(steps=3000, batch_size=64, lr=1e-3, warmup_steps=200, threads=1),

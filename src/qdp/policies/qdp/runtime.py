@@ -282,7 +282,7 @@ class QdpPolicy:
                 R = quat_to_mat(est["part_rot"])
                 sym = 2 * np.pi / self.spec.parts[query.part].symmetry
                 d = (np.arctan2(R[1, 0], R[0, 0]) - np.arctan2(tgt[1, 0], tgt[0, 0]) + sym / 2) % sym - sym / 2
-            return abs(d) <= t.stabilize_yaw and ee[2] - P[2] >= t.stabilize_clearance
+            return bool(abs(d) <= t.stabilize_yaw and ee[2] - P[2] >= t.stabilize_clearance)
         if sk == Skill.GRASP:
             lifted = P[2] - (s.rest_z if s.rest_z is not None else P[2]) >= t.grasp_lift
             held = t.grasp_width[0] <= width <= t.grasp_width[1]
