@@ -35,7 +35,7 @@ def build(preset: str):
     from qdp.assembly.furniture import get_furniture
     from qdp.models import Normalizer
     from qdp.policies.qdp.config import get_preset
-    from qdp.policies.qdp.decoder import SkillDecoder, cond_dim
+    from qdp.policies.qdp.decoder import SkillDecoder, feature_dim
     from qdp.policies.qdp.encoder import QueryCentricEncoder
     from qdp.policies.qdp.states import rot_dim
 
@@ -45,7 +45,7 @@ def build(preset: str):
     nz = {"points": Normalizer([0.3, -0.3, 0.0], [0.8, 0.3, 0.4]), "ee": Normalizer(-np.ones(10), np.ones(10)),
           "target": Normalizer(-np.ones(6 + r), np.ones(6 + r))}
     enc = QueryCentricEncoder(p.encoder, 4, spec.n_parts, spec.n_contacts, nz).eval()
-    cd = cond_dim(p.decoder)
+    cd = feature_dim(p.decoder)
     dec = SkillDecoder(p.decoder, 2, {"cond": Normalizer(-np.ones(cd), np.ones(cd)),
                                       "action": Normalizer(-np.ones(10), np.ones(10))}).eval()
     return p, spec, enc, dec

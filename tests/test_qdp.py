@@ -133,14 +133,14 @@ def test_save_load_round_trip_reproduces_outputs_exactly(tiny_policy):
 
 def _reference_outputs():
     """Outputs of freshly seeded tiny models on fixed inputs (guards silent numerical changes)."""
-    from qdp.policies.qdp.decoder import SkillDecoder, cond_dim
+    from qdp.policies.qdp.decoder import SkillDecoder, cond_dim, feature_dim
     from qdp.policies.qdp.encoder import QueryCentricEncoder
 
     torch.manual_seed(1234)
     ones = lambda n: Normalizer(-np.ones(n), np.ones(n))
     enc = QueryCentricEncoder(TINY.encoder, 4, 5, 4, {"points": ones(3), "ee": ones(10), "target": ones(8)}).eval()
     cd = cond_dim(TINY.decoder)
-    dec = SkillDecoder(TINY.decoder, 2, {"cond": ones(cd), "action": ones(10)}).eval()
+    dec = SkillDecoder(TINY.decoder, 2, {"cond": ones(feature_dim(TINY.decoder)), "action": ones(10)}).eval()
     g = torch.Generator().manual_seed(7)
     pts, ee = torch.rand(1, 16, 3, generator=g), torch.rand(1, 10, generator=g)
     e = enc.estimate(pts, ee, torch.tensor([[2, 1, 0]]))

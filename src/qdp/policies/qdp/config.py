@@ -66,7 +66,10 @@ class DecoderConfig:
     train_steps: DDPM steps (100, ``squaredcos_cap_v2``, epsilon prediction, clipped samples);
     inference_steps: DDIM steps at run time. cond_noise_pos (m) / cond_noise_rot (rad): Gaussian
     noise added to the true conditioning states while training, so the decoder tolerates the
-    encoder's estimation errors at run time (0 reproduces the paper).
+    encoder's estimation errors at run time (0 reproduces the paper; more than a fraction of the
+    1.5 mm insertion clearance teaches the decoder to ignore the offsets insertion needs).
+    relative: add ``P_j - P_i`` and ``P_i - p_e`` to the condition and predict action positions
+    relative to the end-effector (:func:`qdp.policies.qdp.decoder.features`; False = the paper).
     """
 
     horizon: int = 16
@@ -79,8 +82,9 @@ class DecoderConfig:
     train_steps: int = 100
     inference_steps: int = 8
     rotation: str = "rotinv"
-    cond_noise_pos: float = 0.002
-    cond_noise_rot: float = 0.02
+    relative: bool = True
+    cond_noise_pos: float = 0.0005
+    cond_noise_rot: float = 0.01
     screw_cap: int | None = None
 
 

@@ -167,8 +167,14 @@ class DecoderDataset(Dataset):
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         return {"cond": self.cond[i], "action": self.action[i]}
 
-    def fit_normalizers(self) -> dict[str, Normalizer]:
-        return {"cond": Normalizer.fit(self.cond), "action": Normalizer.fit(self.action)}
+    def fit_normalizers(self, cfg=None) -> dict[str, Normalizer]:
+        """Statistics of what the decoder's network sees (:func:`~qdp.policies.qdp.decoder.features`)."""
+        if cfg is None:
+            return {"cond": Normalizer.fit(self.cond), "action": Normalizer.fit(self.action)}
+        from qdp.policies.qdp.decoder import features
+
+        c, a = features(cfg, torch.from_numpy(self.cond), torch.from_numpy(self.action))
+        return {"cond": Normalizer.fit(c.numpy()), "action": Normalizer.fit(a.numpy())}
 
 
 def to_torch(batch: dict, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:

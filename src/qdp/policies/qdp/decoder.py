@@ -23,8 +23,32 @@ ACTION_DIM = 10
 
 
 def cond_dim(cfg: DecoderConfig) -> int:
-    """Per-step size of ``[s_i, s_j, s_e]``."""
+    """Per-step size of the raw condition ``[s_i, s_j, s_e]``."""
     return 3 + rot_dim(cfg.rotation) + 3 + EE_DIM
+
+
+def features(cfg: DecoderConfig, cond: torch.Tensor, action: torch.Tensor | None = None):
+    """What the network sees of raw ``cond (B, n_obs, cond_dim)`` and ``action (B, T, 10)``.
+
+    With ``cfg.relative`` (our default; the paper uses the raw states and absolute actions), the
+    condition gains the offsets ``P_j - P_i`` and ``P_i - p_e`` per step, and action positions are
+    taken relative to the end-effector position at the last observed step ``p_e``: millimetre
+    offsets then span a far larger share of the normalised range than absolute coordinates, which
+    is what a 1.5 mm insertion clearance needs. Rotations and the gripper stay absolute.
+    """
+    if not cfg.relative:
+        return cond, action
+    r = rot_dim(cfg.rotation)
+    p_i, p_j, p_e = cond[..., :3], cond[..., 3 + r:6 + r], cond[..., 6 + r:9 + r]
+    f = torch.cat([cond, p_j - p_i, p_i - p_e], dim=-1)
+    if action is None:
+        return f, None
+    origin = cond[:, -1, 6 + r:9 + r]
+    return f, torch.cat([action[..., :3] - origin[:, None], action[..., 3:]], dim=-1)
+
+
+def feature_dim(cfg: DecoderConfig) -> int:
+    return cond_dim(cfg) + (6 if cfg.relative else 0)
 
 
 def _schedulers(cfg: DecoderConfig):
@@ -47,7 +71,7 @@ class SkillDecoder(nn.Module):
         super().__init__()
         self.cfg, self.skill = cfg, int(skill)
         self.cond_dim = cond_dim(cfg)
-        self.net = ConditionalUnet1D(ACTION_DIM, self.cond_dim * cfg.n_obs_steps, cfg.step_embed_dim,
+        self.net = ConditionalUnet1D(ACTION_DIM, feature_dim(cfg) * cfg.n_obs_steps, cfg.step_embed_dim,
                                      tuple(cfg.down_dims), cfg.kernel_size, cfg.n_groups)
         missing = {"cond", "action"} - set(normalizers)
         if missing:
@@ -84,6 +108,7 @@ class SkillDecoder(nn.Module):
         self._check_cond(cond)
         if self.training and bool((self.cond_noise > 0).any()):
             cond = cond + torch.randn_like(cond) * self.cond_noise.to(cond)
+        cond, action = features(self.cfg, cond, action)
         x0 = self.normalizers["action"].normalize(action)
         noise = torch.randn_like(x0)
         k = torch.randint(0, self.cfg.train_steps, (x0.shape[0],), device=x0.device)
@@ -97,11 +122,15 @@ class SkillDecoder(nn.Module):
                steps: int | None = None) -> torch.Tensor:
         """DDIM-sample raw action chunks ``(B, horizon, 10)`` for raw ``cond``."""
         self._check_cond(cond)
-        g = self._global_cond(cond)
+        g = self._global_cond(features(self.cfg, cond)[0])
         sch = self.sample_scheduler
         sch.set_timesteps(steps or self.cfg.inference_steps)
         x = torch.randn((cond.shape[0], self.cfg.horizon, ACTION_DIM), generator=generator, device="cpu").to(cond)
         for t in sch.timesteps:
             eps = self.net(x, t.to(cond.device), g)
             x = sch.step(eps, t, x, generator=generator).prev_sample
-        return self.normalizers["action"].unnormalize(x)
+        a = self.normalizers["action"].unnormalize(x)
+        if self.cfg.relative:
+            r = rot_dim(self.cfg.rotation)
+            a = torch.cat([a[..., :3] + cond[:, -1, 6 + r:9 + r][:, None], a[..., 3:]], dim=-1)
+        return a

@@ -65,7 +65,7 @@ def train_decoder(store_path: str | Path, skill: str | int, out: str | Path, cfg
               rotation=cfg.rotation, cap=cfg.screw_cap if sk == Skill.SCREW else None)
     train_ds = DecoderDataset(store, sk, episodes=tr, **kw)
     val_ds = DecoderDataset(store, sk, episodes=va, **kw) if va.any() else None
-    model = SkillDecoder(cfg, int(sk), train_ds.fit_normalizers())
+    model = SkillDecoder(cfg, int(sk), train_ds.fit_normalizers(cfg))
     meta = {"furniture": spec.name, "store": str(store_path), "store_episodes": store.n_episodes,
             "skill_name": sk.name.lower(), "train_windows": len(train_ds)}
     return train(model, train_ds, val_ds, tcfg, out, resume=resume, progress=progress, extra_meta=meta)
