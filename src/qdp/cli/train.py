@@ -43,7 +43,7 @@ def _cmd_decoder(args: argparse.Namespace) -> int:
     out = {}
     for sk in skills:
         res = train_decoder(args.store, sk, Path(args.out) / f"decoder_{sk}", cfg,
-                            override(p.decoder_train, **_overrides(args)), resume=not args.no_resume,
+                            override(p.decoder_train_for(sk), **_overrides(args)), resume=not args.no_resume,
                             progress=not args.quiet)
         out[sk] = res.__dict__
     print(json.dumps(out, indent=1))

@@ -116,6 +116,14 @@ class Preset:
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     encoder_train: TrainConfig = field(default_factory=TrainConfig)
     decoder_train: TrainConfig = field(default_factory=TrainConfig)
+    decoder_steps: dict = field(default_factory=dict)
+    """Per-skill optimiser steps overriding ``decoder_train.steps`` (the precision skills)."""
+
+    def decoder_train_for(self, skill: str) -> TrainConfig:
+        from dataclasses import replace
+
+        steps = self.decoder_steps.get(skill)
+        return replace(self.decoder_train, steps=steps) if steps else self.decoder_train
 
 
 PRESETS: dict[str, Preset] = {
@@ -124,6 +132,7 @@ PRESETS: dict[str, Preset] = {
         decoder=DecoderConfig(),
         encoder_train=TrainConfig(steps=4000, batch_size=32, lr=1e-3, warmup_steps=200, threads=1),
         decoder_train=TrainConfig(steps=3000, batch_size=64, lr=1e-3, warmup_steps=200, threads=1),
+        decoder_steps={"insert": 8000, "screw": 8000},
     ),
     "paper": Preset(
         encoder=EncoderConfig(n_points=4096, pointnet_dims=(64, 128, 256, 512), point_feat=512, embed_dim=64,

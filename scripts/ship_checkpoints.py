@@ -1,0 +1,58 @@
+"""Copy the exported models of a policy folder into checkpoints/<name>/ with a manifest.
+
+    python scripts/ship_checkpoints.py --policy runs/qdp_cpu --name qdp_cpu_one_leg \
+        --store data/one_leg_med.zarr
+
+The manifest records, per model, the command that trains it, its training step, size and the
+SHA-256 of its weights, so a user can reproduce or verify what ships in the repository.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+MODELS = {
+    "encoder": "qdp train encoder --store {store} --out {policy} --preset cpu",
+    "decoder_stabilize": "qdp train decoder --skill stabilize --store {store} --out {policy} --preset cpu",
+    "decoder_grasp": "qdp train decoder --skill grasp --store {store} --out {policy} --preset cpu",
+    "decoder_insert": "qdp train decoder --skill insert --store {store} --out {policy} --preset cpu",
+    "decoder_screw": "qdp train decoder --skill screw --store {store} --out {policy} --preset cpu",
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="runs/qdp_cpu")
+    ap.add_argument("--name", default="qdp_cpu_one_leg")
+    ap.add_argument("--store", default="data/one_leg_med.zarr")
+    ap.add_argument("--collect", default="qdp collect --furniture one_leg --episodes 300 --randomness med --seed 0 "
+                                         "--workers 2 --out data/one_leg_med.zarr")
+    a = ap.parse_args()
+    out = Path("checkpoints") / a.name
+    manifest = {"collect": a.collect, "models": {}}
+    for name, cmd in MODELS.items():
+        src = Path(a.policy) / name / "model"
+        if not (src / "meta.json").is_file():
+            print(f"{src} is missing: train it first ({cmd.format(store=a.store, policy=a.policy)})", file=sys.stderr)
+            return 2
+        dst = out / name
+        if dst.exists():
+            shutil.rmtree(dst)
+        shutil.copytree(src, dst)
+        w = (dst / "model.safetensors").read_bytes()
+        meta = json.loads((dst / "meta.json").read_text())
+        manifest["models"][name] = {"command": cmd.format(store=a.store, policy=a.policy), "step": meta.get("step"),
+                                    "bytes": len(w), "sha256": hashlib.sha256(w).hexdigest()}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    total = sum(m["bytes"] for m in manifest["models"].values())
+    print(f"{out}: {len(MODELS)} models, {total / 1e6:.1f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

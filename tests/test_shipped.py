@@ -1,0 +1,39 @@
+"""The trained `cpu` checkpoints shipped in checkpoints/: intact, loadable, and they act."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from qdp.assembly.skills import NO_CONTACT, Query, Skill
+
+ROOT = Path(__file__).resolve().parents[1] / "checkpoints" / "qdp_cpu_one_leg"
+SKILLS = ("stabilize", "grasp", "insert", "screw")
+
+
+def test_manifest_matches_the_shipped_weights():
+    manifest = json.loads((ROOT / "manifest.json").read_text())
+    assert set(manifest["models"]) == {"encoder", *(f"decoder_{s}" for s in SKILLS)}
+    for name, m in manifest["models"].items():
+        data = (ROOT / name / "model.safetensors").read_bytes()
+        assert hashlib.sha256(data).hexdigest() == m["sha256"], name
+        assert "qdp train" in m["command"]
+
+
+def test_shipped_low_level_runs_a_stabilize_chunk_in_the_simulator(one_leg_env):
+    from qdp.policies.qdp import load_qdp
+
+    pol = load_qdp("one_leg", {s: ROOT / f"decoder_{s}" for s in SKILLS}, ROOT / "encoder")
+    obs, _ = one_leg_env.reset(seed=3)
+    spec = one_leg_env.furniture
+    q = Query(Skill.STABILIZE, spec.part_id(spec.base), NO_CONTACT)
+    start = obs["parts"][spec.part_id(spec.base), :3].copy()
+    for _ in range(16):
+        a = pol.act(obs, q)
+        assert a.shape == (10,) and np.all(np.isfinite(a))
+        obs, *_ = one_leg_env.step(a)
+    est = pol.slots[0].last
+    # the encoder sees the tabletop where it is (within a few centimetres after a few steps)
+    assert np.linalg.norm(est["part_pos"] - obs["parts"][spec.part_id(spec.base), :3]) < 0.03
+    assert np.linalg.norm(obs["robot"]["ee_pos"] - start) < 0.5
