@@ -3,7 +3,8 @@
     python scripts/ship_checkpoints.py --policy runs/qdp_cpu --name qdp_cpu_one_leg \
         --store data/one_leg_med.zarr
 
-The manifest records, per model, the command that trains it, its training step, size and the
+Weights are stored in float16 (half the size; the models load them into float32). The manifest
+records, per model, the command that trains it, its training step, size and the
 SHA-256 of its weights, so a user can reproduce or verify what ships in the repository.
 """
 
@@ -44,9 +45,15 @@ def main() -> int:
         if dst.exists():
             shutil.rmtree(dst)
         shutil.copytree(src, dst)
+        # float16 halves the repository's size; loading copies into the float32 modules
+        from safetensors.torch import load_file, save_file
+
+        t = load_file(str(dst / "model.safetensors"))
+        save_file({k: v.half() if v.is_floating_point() else v for k, v in t.items()}, str(dst / "model.safetensors"))
         w = (dst / "model.safetensors").read_bytes()
         meta = json.loads((dst / "meta.json").read_text())
         manifest["models"][name] = {"command": cmd.format(store=a.store, policy=a.policy), "step": meta.get("step"),
+                                    "dtype": "float16",
                                     "bytes": len(w), "sha256": hashlib.sha256(w).hexdigest()}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     total = sum(m["bytes"] for m in manifest["models"].values())

@@ -86,10 +86,12 @@ def test_learned_policies_run_through_the_harness_with_diagnostics(small_store, 
         res = evaluate(_cfg(policy=pol, policy_dir=str(root), rollouts=1, repetitions=1), tmp_path / f"{pol}.json",
                        progress=False)
         json.loads((tmp_path / f"{pol}.json").read_text())
-        o = res["episodes"][0]["outcomes"][0]
-        assert o["skill"] == "stabilize" and not o["success"]  # two training steps do not stabilize
-        assert o["cause"] in ("pose_estimation", "manipulation")
-        if pol == "qdp":
-            assert o["est_error_mm"]["part_pos"] > 0
-        else:
-            assert o["est_error_mm"] is None
+        outcomes = res["episodes"][0]["outcomes"]
+        assert outcomes[0]["skill"] == "stabilize"
+        assert not outcomes[-1]["success"] or res["episodes"][0]["success"]  # chained: stops at a failure
+        for o in outcomes:
+            assert o["cause"] is None if o["success"] else o["cause"] in ("pose_estimation", "manipulation")
+            if pol == "qdp":
+                assert o["est_error_mm"]["part_pos"] > 0
+            else:
+                assert o["est_error_mm"] is None

@@ -35,7 +35,8 @@ class TerminalConfig:
 
     They follow where the scripted expert ends each skill in the demonstrations (one_leg, Medium):
     stabilize ends with the tabletop in the corner and the hand 0.20 m above it; grasp with the
-    leg held (opening 0.032 m) and lifted ~0.15 m; insert with the leg 0.051 m above the hole, the
+    leg held (opening 0.032 m) and lifted ~0.15 m (the check waits for 0.13 m: stopping at a
+    lower lift hands insert a state its decoder never saw, and it then missed the hole); insert with the leg 0.051 m above the hole, the
     gripper open and the hand 0.055 m above the leg's origin; screw with the leg seated (0.031–0.036
     m above the hole), the gripper open and the hand lifted off.
     """
@@ -44,7 +45,7 @@ class TerminalConfig:
     stabilize_yaw: float = np.deg2rad(5.0)
     stabilize_clearance: float = 0.18
     grasp_width: tuple[float, float] = (0.010, 0.070)
-    grasp_lift: float = 0.05
+    grasp_lift: float = 0.13
     grasp_xy: float = 0.015
     open_width: float = 0.070
     insert_xy: float = 0.006
@@ -82,11 +83,13 @@ class QdpPolicy:
         terminal: thresholds of the terminal checks.
         seed: seed of the diffusion sampling noise.
         n_envs: number of environments served by :meth:`act_batch`.
+        inference_steps: DDIM steps (default: each decoder's). action_steps: actions executed per
+            chunk before re-planning (default: each decoder's ``n_action_steps``, 8).
     """
 
     def __init__(self, furniture: FurnitureSpec | str, decoders: dict, encoder: QueryCentricEncoder | None = None,
                  cloud_source=None, terminal: TerminalConfig = TerminalConfig(), seed: int = 0, n_envs: int = 1,
-                 device: str = "cpu", inference_steps: int | None = None):
+                 device: str = "cpu", inference_steps: int | None = None, action_steps: int | None = None):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
         self.decoders = {Skill.parse(k): v.eval().to(device) for k, v in decoders.items()}
         if not self.decoders:
@@ -113,6 +116,7 @@ class QdpPolicy:
         self.terminal = terminal
         self.device = torch.device(device)
         self.inference_steps = inference_steps
+        self.action_steps = action_steps
         self.seed = seed
         self.n_envs = n_envs
         self.reset(seed)
@@ -218,7 +222,7 @@ class QdpPolicy:
             chunk = dec.sample(cond, generator=self.gen, steps=self.inference_steps).cpu().numpy()
             start = self.n_obs - 1
             for b, c in zip(bs, chunk):
-                self.slots[envs[b]].queue.extend(c[start:start + dec.cfg.n_action_steps])
+                self.slots[envs[b]].queue.extend(c[start:start + (self.action_steps or dec.cfg.n_action_steps)])
         out = np.empty((len(envs), 10), dtype=np.float64)
         for b, e in enumerate(envs):
             s = self.slots[e]
