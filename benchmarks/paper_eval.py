@@ -112,7 +112,9 @@ def main() -> int:
         def steps_of(run: Path) -> list[int]:
             return sorted(int(p.name[5:]) for p in (run / "checkpoints").glob("step_*") if p.is_dir())
 
-        dec_steps = steps_of(main_dir / "decoder_insert")
+        # checkpoints every decoder has (insert and screw train longer than stabilize and grasp)
+        dec_steps = sorted(set.intersection(*(set(steps_of(main_dir / f"decoder_{s}"))
+                                              for s in ("stabilize", "grasp", "insert", "screw"))))
         enc_steps = steps_of(main_dir / "encoder")
         dec_total, enc_total = max(dec_steps), max(enc_steps)
         for name, pol in (("QDP", "qdp"), ("QDP-A", "qdp-a"), ("DP3", "dp3"), ("BC", "bc")):
