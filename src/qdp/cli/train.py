@@ -69,11 +69,11 @@ def register(sub) -> None:
     t = sub.add_parser("train", help="train QDP's encoder or skill decoders from a demonstration store")
     tsub = t.add_subparsers(dest="model", required=True)
 
-    def common(q):
+    def common(q, rotation: bool = False):
         q.add_argument("--store", required=True, help="demonstration store (qdp collect)")
         q.add_argument("--out", default="runs/qdp", help="policy folder (default runs/qdp)")
         q.add_argument("--preset", default="cpu", help="named preset: cpu | paper | tiny")
-        if q.prog.split()[-1] in ("encoder", "decoder"):
+        if rotation:
             q.add_argument("--rotation", default=None, choices=["rotinv", "quat"], help="rotation form (default: preset's)")
         q.add_argument("--steps", type=int, default=None, help="override the preset's optimiser steps")
         q.add_argument("--batch-size", type=int, default=None)
@@ -86,7 +86,7 @@ def register(sub) -> None:
         q.add_argument("--quiet", action="store_true")
 
     e = tsub.add_parser("encoder", help="the query-centric encoder (all skills, synthetic clouds)")
-    common(e)
+    common(e, rotation=True)
     e.add_argument("--points", type=int, default=None, help="points per cloud (default: preset's)")
     e.add_argument("--frame", default=None, choices=["world", "ee"],
                    help="regress in the world frame (paper) or relative to the end-effector")
@@ -97,7 +97,7 @@ def register(sub) -> None:
                    help="the w/o query ablation: estimate all parts jointly, read out the queried one")
     e.set_defaults(func=_cmd_encoder)
     d = tsub.add_parser("decoder", help="a skill's diffusion action decoder (or all four)")
-    common(d)
+    common(d, rotation=True)
     d.add_argument("--skill", default="all", help="stabilize | grasp | insert | screw | all")
     d.set_defaults(func=_cmd_decoder)
     for kind, text in (("bc", "the BC baseline (cloud + proprioception -> action chunk, regression)"),

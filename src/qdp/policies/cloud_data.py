@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
 from torch.utils.data import Dataset
 
 from qdp.assembly.skills import Skill
@@ -19,7 +20,7 @@ from qdp.data.sampler import segments, window_indices
 from qdp.data.store import DemoStore
 from qdp.models import Normalizer
 from qdp.policies.qdp.datasets import store_furniture
-from qdp.policies.qdp.states import ee_state
+from qdp.policies.qdp.states import EE_DIM, ee_state
 
 N_SKILLS = len(Skill)
 
@@ -80,3 +81,38 @@ class CloudChunkDataset(Dataset):
         pick = rng.choice(len(self), size=min(n_clouds, len(self)), replace=False)
         pts = np.concatenate([self.cloud(int(i), rng) for i in pick])
         return {"points": Normalizer.fit(pts), "agent": Normalizer.fit(self.agent), "action": Normalizer.fit(self.action)}
+
+
+class CloudChunkModel(torch.nn.Module):
+    """What BC and DP3 share: the ``points`` / ``agent`` / ``action`` normalisers, saving and
+    rebuilding from a checkpoint's meta, and the input checks. Subclasses set ``config_cls``."""
+
+    config_cls: type
+
+    def __init__(self, cfg, normalizers: dict[str, Normalizer]):
+        super().__init__()
+        missing = {"points", "agent", "action"} - set(normalizers)
+        if missing:
+            raise ValueError(f"{self.kind} normalisers missing {sorted(missing)}")
+        self.cfg, self.normalizers = cfg, normalizers
+
+    def export_meta(self) -> dict:
+        from dataclasses import asdict
+
+        return {"config": asdict(self.cfg), "normalizers": {k: v.state_dict() for k, v in self.normalizers.items()}}
+
+    @classmethod
+    def from_meta(cls, meta: dict):
+        from qdp.policies.qdp.config import from_dict
+
+        return cls(from_dict(cls.config_cls, meta["config"]),
+                   {k: Normalizer.from_state_dict(v) for k, v in meta["normalizers"].items()})
+
+    def normalized_inputs(self, points: torch.Tensor, agent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Check ``points (B, N, 3)`` and ``agent (B, n_obs, 10 + n_skills)``, return them normalised."""
+        want = (self.cfg.n_obs_steps, EE_DIM + N_SKILLS)
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must be (B, N, 3), got shape {tuple(points.shape)}")
+        if agent.dim() != 3 or tuple(agent.shape[1:]) != want:
+            raise ValueError(f"agent state must be (B, {want[0]}, {want[1]}), got shape {tuple(agent.shape)}")
+        return self.normalizers["points"].normalize(points), self.normalizers["agent"].normalize(agent)

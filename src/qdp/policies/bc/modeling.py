@@ -5,15 +5,15 @@ backbone as QDP's encoder, no query beyond the skill, no diffusion.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import Normalizer, PointNet
-from qdp.policies.cloud_data import N_SKILLS
-from qdp.policies.qdp.config import TrainConfig, from_dict
+from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel
+from qdp.policies.qdp.config import TrainConfig
 from qdp.policies.qdp.states import EE_DIM
 
 ACTION_DIM = 10
@@ -67,41 +67,20 @@ class BcNet(nn.Module):
         return self.out(self.head(z)).view(-1, self.cfg.horizon, ACTION_DIM)
 
 
-class BcModel(nn.Module):
+class BcModel(CloudChunkModel):
     kind = "bc"
+    config_cls = BcConfig
 
     def __init__(self, cfg: BcConfig, normalizers: dict[str, Normalizer]):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg, normalizers)
         self.net = BcNet(cfg)
-        missing = {"points", "agent", "action"} - set(normalizers)
-        if missing:
-            raise ValueError(f"BC normalisers missing {sorted(missing)}")
-        self.normalizers = normalizers
-
-    def export_meta(self) -> dict:
-        return {"config": asdict(self.cfg), "normalizers": {k: v.state_dict() for k, v in self.normalizers.items()}}
-
-    @classmethod
-    def from_meta(cls, meta: dict) -> "BcModel":
-        return cls(from_dict(BcConfig, meta["config"]),
-                   {k: Normalizer.from_state_dict(v) for k, v in meta["normalizers"].items()})
-
-    def _inputs(self, points, agent):
-        want = (self.cfg.n_obs_steps, EE_DIM + N_SKILLS)
-        if points.dim() != 3 or points.shape[-1] != 3:
-            raise ValueError(f"points must be (B, N, 3), got shape {tuple(points.shape)}")
-        if agent.dim() != 3 or tuple(agent.shape[1:]) != want:
-            raise ValueError(f"agent state must be (B, {want[0]}, {want[1]}), got shape {tuple(agent.shape)}")
-        nz = self.normalizers
-        return nz["points"].normalize(points), nz["agent"].normalize(agent)
 
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        pred = self.net(*self._inputs(batch["points"], batch["agent"]))
+        pred = self.net(*self.normalized_inputs(batch["points"], batch["agent"]))
         loss = F.mse_loss(pred, self.normalizers["action"].normalize(batch["action"]))
         return loss, {"loss": loss.item()}
 
     @torch.no_grad()
     def predict(self, points: torch.Tensor, agent: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Raw action chunk ``(B, horizon, 10)``."""
-        return self.normalizers["action"].unnormalize(self.net(*self._inputs(points, agent)))
+        return self.normalizers["action"].unnormalize(self.net(*self.normalized_inputs(points, agent)))

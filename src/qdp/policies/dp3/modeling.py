@@ -7,15 +7,16 @@ includes the skill's one-hot (the hierarchy tells the baseline which skill it is
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import ConditionalUnet1D, Normalizer, PointNet
-from qdp.policies.cloud_data import N_SKILLS
-from qdp.policies.qdp.config import TrainConfig, from_dict
+from qdp.models.diffusion import ddim_sample, make_schedulers
+from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel
+from qdp.policies.qdp.config import TrainConfig
 from qdp.policies.qdp.states import EE_DIM
 
 ACTION_DIM = 10
@@ -49,14 +50,12 @@ DP3_PRESETS = {
 }
 
 
-class Dp3Model(nn.Module):
+class Dp3Model(CloudChunkModel):
     kind = "dp3"
+    config_cls = Dp3Config
 
     def __init__(self, cfg: Dp3Config, normalizers: dict[str, Normalizer]):
-        super().__init__()
-        from diffusers import DDIMScheduler, DDPMScheduler
-
-        self.cfg = cfg
+        super().__init__(cfg, normalizers)
         self.net = nn.ModuleDict({
             "points": PointNet(3, cfg.encoder_dims, cfg.point_feat, norm="layer"),
             "state": nn.Sequential(*[m for a, b in zip((cfg.n_obs_steps * (EE_DIM + N_SKILLS),) + cfg.state_dims[:-1],
@@ -64,33 +63,11 @@ class Dp3Model(nn.Module):
         })
         self.net["unet"] = ConditionalUnet1D(ACTION_DIM, cfg.point_feat + cfg.state_dims[-1], cfg.step_embed_dim,
                                              tuple(cfg.down_dims), cfg.kernel_size, cfg.n_groups)
-        missing = {"points", "agent", "action"} - set(normalizers)
-        if missing:
-            raise ValueError(f"DP3 normalisers missing {sorted(missing)}")
-        self.normalizers = normalizers
-        kw = dict(num_train_timesteps=cfg.train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
-                  prediction_type="sample")
-        self.train_scheduler = DDPMScheduler(**kw)
-        self.sample_scheduler = DDIMScheduler(**kw, set_alpha_to_one=True, steps_offset=0)
-
-    def export_meta(self) -> dict:
-        return {"config": asdict(self.cfg), "normalizers": {k: v.state_dict() for k, v in self.normalizers.items()}}
-
-    @classmethod
-    def from_meta(cls, meta: dict) -> "Dp3Model":
-        return cls(from_dict(Dp3Config, meta["config"]),
-                   {k: Normalizer.from_state_dict(v) for k, v in meta["normalizers"].items()})
+        self.train_scheduler, self.sample_scheduler = make_schedulers(cfg.train_steps, "sample")
 
     def _cond(self, points: torch.Tensor, agent: torch.Tensor) -> torch.Tensor:
-        want = (self.cfg.n_obs_steps, EE_DIM + N_SKILLS)
-        if points.dim() != 3 or points.shape[-1] != 3:
-            raise ValueError(f"points must be (B, N, 3), got shape {tuple(points.shape)}")
-        if agent.dim() != 3 or tuple(agent.shape[1:]) != want:
-            raise ValueError(f"agent state must be (B, {want[0]}, {want[1]}), got shape {tuple(agent.shape)}")
-        nz = self.normalizers
-        f = self.net["points"](nz["points"].normalize(points))
-        s = self.net["state"](nz["agent"].normalize(agent).flatten(1))
-        return torch.cat([f, s], dim=-1)
+        pts, ag = self.normalized_inputs(points, agent)
+        return torch.cat([self.net["points"](pts), self.net["state"](ag.flatten(1))], dim=-1)
 
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         cond = self._cond(batch["points"], batch["agent"])
@@ -104,9 +81,6 @@ class Dp3Model(nn.Module):
     @torch.no_grad()
     def predict(self, points: torch.Tensor, agent: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         cond = self._cond(points, agent)
-        sch = self.sample_scheduler
-        sch.set_timesteps(self.cfg.inference_steps)
-        x = torch.randn((points.shape[0], self.cfg.horizon, ACTION_DIM), generator=generator).to(cond)
-        for t in sch.timesteps:
-            x = sch.step(self.net["unet"](x, t.to(cond.device), cond), t, x, generator=generator).prev_sample
+        x = ddim_sample(lambda x, t: self.net["unet"](x, t, cond), (points.shape[0], self.cfg.horizon, ACTION_DIM),
+                        self.sample_scheduler, self.cfg.inference_steps, cond, generator)
         return self.normalizers["action"].unnormalize(x)

@@ -61,8 +61,6 @@ class EncoderDataset(Dataset):
         q = store.step_array("query").astype(np.int64)
         caps = {int(Skill.SCREW): screw_cap} if screw_cap else None
         segs = segments(store.episode_ends, q[:, 0], None, caps, episodes)
-        if caps is None and episodes is not None:
-            segs = segments(store.episode_ends, None, None, None, episodes)
         self.index = np.concatenate([np.arange(a, b) for a, b in segs]) if len(segs) else np.zeros(0, np.int64)
         if len(self.index) == 0:
             raise ValueError(f"{store.path}: no steps selected for the encoder")

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import ConditionalUnet1D, Normalizer
+from qdp.models.diffusion import ddim_sample, make_schedulers
 from qdp.policies.qdp.config import DecoderConfig, from_dict
 from qdp.policies.qdp.states import EE_DIM, rot_dim
 
@@ -51,14 +52,6 @@ def feature_dim(cfg: DecoderConfig) -> int:
     return cond_dim(cfg) + (6 if cfg.relative else 0)
 
 
-def _schedulers(cfg: DecoderConfig):
-    from diffusers import DDIMScheduler, DDPMScheduler
-
-    kw = dict(num_train_timesteps=cfg.train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
-              prediction_type="epsilon")
-    return DDPMScheduler(**kw, variance_type="fixed_small"), DDIMScheduler(**kw, set_alpha_to_one=True, steps_offset=0)
-
-
 class SkillDecoder(nn.Module):
     """One skill's decoder with its normalisers (``cond`` (cond_dim,), ``action`` (10,)).
 
@@ -77,7 +70,7 @@ class SkillDecoder(nn.Module):
         if missing:
             raise ValueError(f"decoder normalisers missing {sorted(missing)}")
         self.normalizers = normalizers
-        self.train_scheduler, self.sample_scheduler = _schedulers(cfg)
+        self.train_scheduler, self.sample_scheduler = make_schedulers(cfg.train_steps, "epsilon")
         r = rot_dim(cfg.rotation)
         noise = torch.zeros(self.cond_dim)
         noise[:3] = cfg.cond_noise_pos
@@ -123,12 +116,8 @@ class SkillDecoder(nn.Module):
         """DDIM-sample raw action chunks ``(B, horizon, 10)`` for raw ``cond``."""
         self._check_cond(cond)
         g = self._global_cond(features(self.cfg, cond)[0])
-        sch = self.sample_scheduler
-        sch.set_timesteps(steps or self.cfg.inference_steps)
-        x = torch.randn((cond.shape[0], self.cfg.horizon, ACTION_DIM), generator=generator, device="cpu").to(cond)
-        for t in sch.timesteps:
-            eps = self.net(x, t.to(cond.device), g)
-            x = sch.step(eps, t, x, generator=generator).prev_sample
+        x = ddim_sample(lambda x, t: self.net(x, t, g), (cond.shape[0], self.cfg.horizon, ACTION_DIM),
+                        self.sample_scheduler, steps or self.cfg.inference_steps, cond, generator)
         a = self.normalizers["action"].unnormalize(x)
         if self.cfg.relative:
             r = rot_dim(self.cfg.rotation)

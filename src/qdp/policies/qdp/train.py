@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +68,3 @@ def train_decoder(store_path: str | Path, skill: str | int, out: str | Path, cfg
     meta = {"furniture": spec.name, "store": str(store_path), "store_episodes": store.n_episodes,
             "skill_name": sk.name.lower(), "train_windows": len(train_ds)}
     return train(model, train_ds, val_ds, tcfg, out, resume=resume, progress=progress, extra_meta=meta)
-
-
-def describe(cfg) -> dict:
-    return asdict(cfg)

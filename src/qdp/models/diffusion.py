@@ -1,0 +1,29 @@
+"""Diffusion helpers shared by every diffusion policy (QDP's decoders, DP3): ``diffusers``'
+schedulers with Diffusion Policy's settings, and the DDIM sampling loop."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+
+def make_schedulers(train_steps: int = 100, prediction_type: str = "epsilon"):
+    """``(DDPM for training, DDIM for sampling)``: squared-cosine schedule, clipped samples."""
+    from diffusers import DDIMScheduler, DDPMScheduler
+
+    kw = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+              prediction_type=prediction_type)
+    return DDPMScheduler(**kw, variance_type="fixed_small"), DDIMScheduler(**kw, set_alpha_to_one=True, steps_offset=0)
+
+
+@torch.no_grad()
+def ddim_sample(denoise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], shape: tuple[int, ...], scheduler,
+                steps: int, like: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Run ``steps`` DDIM steps from Gaussian noise of ``shape`` (drawn on the CPU so a seeded
+    generator gives the same chunk on any device); ``denoise(x, t)`` is the network's output."""
+    scheduler.set_timesteps(steps)
+    x = torch.randn(shape, generator=generator, device="cpu").to(like)
+    for t in scheduler.timesteps:
+        x = scheduler.step(denoise(x, t.to(like.device)), t, x, generator=generator).prev_sample
+    return x
