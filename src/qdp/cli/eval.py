@@ -25,7 +25,41 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval_hierarchy(args: argparse.Namespace) -> int:
+    from qdp.agent.evaluate import HierarchyEvalConfig, evaluate_hierarchy
+
+    cfg = HierarchyEvalConfig(furniture=args.furniture, randomness=args.randomness, low_level=args.low_level,
+                              checkpoints=None if args.low_level == "expert" else args.checkpoints,
+                              backend=args.backend, model=args.model, base_url=args.base_url, episodes=args.episodes,
+                              seed=args.seed, max_queries=args.max_queries, max_steps=args.max_steps,
+                              workers=args.workers)
+    out = args.out or f"results/hierarchy/{cfg.low_level}_{cfg.furniture}_{cfg.randomness}.json"
+    res = evaluate_hierarchy(cfg, out, progress=not args.quiet)
+    print(json.dumps({"legs_assembled_at_least": res["legs_assembled_at_least"], "task_success": res["task_success"],
+                      "outcomes": res["outcomes"],
+                      "per_skill": {s: v["success_rate"] for s, v in res["per_skill"].items()}, "out": out}, indent=1))
+    return 0
+
+
 def register(sub) -> None:
+    h = sub.add_parser("eval-hierarchy", help="evaluate the whole hierarchy (planner + low level): legs assembled "
+                                              "over N episodes (resumable)")
+    h.add_argument("--furniture", default="square_table", choices=["one_leg", "square_table"])
+    h.add_argument("--randomness", default="med", choices=["low", "med", "high"])
+    h.add_argument("--low-level", default="qdp", choices=["qdp", "qdp-a", "bc", "dp3", "expert"])
+    h.add_argument("--checkpoints", default="checkpoints/qdp_cpu_square_table")
+    h.add_argument("--backend", default="offline", choices=["offline", "openai"])
+    h.add_argument("--model", default=None, help="VLM model name (openai backend)")
+    h.add_argument("--base-url", default=None, help="OpenAI-compatible server URL with /v1")
+    h.add_argument("--episodes", type=int, default=50)
+    h.add_argument("--seed", type=int, default=20_000, help="episodes use seeds seed, seed+1, ...")
+    h.add_argument("--max-queries", type=int, default=30, help="planner decisions per episode")
+    h.add_argument("--max-steps", type=int, default=5000, help="control steps per episode")
+    h.add_argument("--workers", type=int, default=2)
+    h.add_argument("--out", default=None, help="results JSON (default results/hierarchy/<low>_<furniture>_<rand>.json)")
+    h.add_argument("--quiet", action="store_true")
+    h.set_defaults(func=_cmd_eval_hierarchy)
+
     e = sub.add_parser("eval", help="evaluate a policy per skill with the paper's protocol (resumable)")
     e.add_argument("--policy", default="qdp", help="expert | qdp | qdp-a | bc | dp3")
     e.add_argument("--policy-dir", default="runs/qdp_cpu", help="folder written by qdp train (ablations: their own)")

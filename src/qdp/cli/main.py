@@ -8,15 +8,28 @@ import sys
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from qdp.evaluation.demo import run_hardcoded_demo
+    from qdp.agent.demo import run_demo
+    from qdp.cli.plan import client_factory
 
     size = tuple(int(v) for v in args.size.lower().split("x"))[::-1]  # WxH -> (H, W)
-    summary = run_hardcoded_demo(
-        args.out, seed=args.seed, hole=args.hole, cameras=tuple(args.cameras.split(",")),
-        image_size=size, video=not args.no_video,
-    )
-    print(json.dumps(summary, indent=2))
-    return 0 if summary["success"] else 1
+    tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    for t in tasks:
+        if t not in ("one_leg", "square_table"):
+            raise ValueError(f"unknown task {t!r} in --tasks; choose one_leg and/or square_table")
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    summary = run_demo(args.out, tasks=tasks, episodes=args.episodes, seed=args.seed, randomness=args.randomness,
+                       robot=args.robot, low_level=args.low_level, checkpoints=args.checkpoints,
+                       make_client=client_factory(args), camera=args.camera, image_size=size,
+                       video=not args.no_video, video_every=args.video_every,
+                       progress=None if args.quiet else (lambda m: print(m, flush=True)))
+    brief = {t: {"success_rate": v["success_rate"], "legs_assembled": v["legs_assembled"],
+                 "per_skill": {s: f"{x['successes']}/{x['attempts']}" for s, x in v["per_skill"].items()}}
+             for t, v in summary["tasks"].items()}
+    print(json.dumps(brief, indent=1))
+    print(f"wrote {args.out}/summary.json" + ("" if args.no_video else f" and the videos in {args.out}/")
+          + f" in {summary['wall_time_s']} s")
+    return 0
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
@@ -70,13 +83,26 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qdp", description="Query-Centric Diffusion Policy for furniture assembly")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="run the main job: one_leg assembled by the hard-coded motion, video + summary")
+    from qdp.cli.plan import add_vlm_backend
+
+    d = sub.add_parser("demo", help="the main job: the hierarchy (planner + QDP) assembles one_leg, then "
+                                    "square_table; videos with the Set-of-Mark overlay + a per-skill summary")
     d.add_argument("--out", default="outputs/demo", help="output folder (default: outputs/demo)")
+    d.add_argument("--tasks", default="one_leg,square_table", help="comma-separated tasks, run in this order")
+    d.add_argument("--episodes", type=int, default=1, help="episodes per task (seeds --seed, --seed+1, ...)")
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--hole", default="hole3", help="hole to screw leg4 into (hole1..hole4)")
-    d.add_argument("--cameras", default="front,right", help="comma-separated cameras for the video")
-    d.add_argument("--size", default="320x240", help="per-camera video size WxH")
-    d.add_argument("--no-video", action="store_true", help="skip rendering (summary only)")
+    d.add_argument("--randomness", default="med", choices=["low", "med", "high"])
+    d.add_argument("--robot", default="panda", help="robot registry name (panda)")
+    d.add_argument("--low-level", default="qdp", choices=["qdp", "qdp-a", "bc", "dp3", "expert"],
+                   help="qdp: encoder + decoders; qdp-a: decoders on true states; expert: the scripted FSM")
+    d.add_argument("--checkpoints", default="checkpoints/qdp_cpu_square_table",
+                   help="model folder (encoder/, decoder_<skill>/; bc/ or dp3/ for the baselines)")
+    d.add_argument("--camera", default="front", help="the planner's camera (also the video's)")
+    d.add_argument("--size", default="320x240", help="camera image size WxH")
+    d.add_argument("--video-every", type=int, default=4, help="render a video frame every N control steps")
+    d.add_argument("--no-video", action="store_true", help="skip the videos (summary only; much faster)")
+    d.add_argument("--quiet", action="store_true")
+    add_vlm_backend(d)
     d.set_defaults(func=_cmd_demo)
 
     c = sub.add_parser("collect", help="collect scripted demonstrations into a Zarr store (resumable)")

@@ -35,7 +35,8 @@ def _client_factory(args: argparse.Namespace):
     return make
 
 
-def _add_backend(p: argparse.ArgumentParser) -> None:
+def add_vlm_backend(p: argparse.ArgumentParser) -> None:
+    """The planner backend options (shared with ``qdp demo``)."""
     p.add_argument("--backend", default="offline", choices=["offline", "openai", "replay"],
                    help="offline: the rule-based scene reasoner (no network, not a VLM); openai: any "
                         "OpenAI-compatible server; replay: answers from a --record folder")
@@ -45,6 +46,15 @@ def _add_backend(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retries", type=int, default=3, help="VLM request retries on time-outs and 5xx")
     p.add_argument("--record", default=None, help="record every request and answer into this folder")
     p.add_argument("--recording", default=None, help="folder to replay (--backend replay)")
+
+
+def client_factory(args: argparse.Namespace):
+    """Public name of the backend factory (for ``qdp demo``)."""
+    return _client_factory(args)
+
+
+def _add_backend(p: argparse.ArgumentParser) -> None:
+    add_vlm_backend(p)
     p.add_argument("--camera", default="front")
     p.add_argument("--skill-retries", type=int, default=3, help="re-executions of a failed skill from its restored state")
 

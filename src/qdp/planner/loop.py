@@ -132,6 +132,7 @@ class VlmPlanner:
         self.ident_step: PlanStep | None = None
         self.plan: list[Query] | None = None
         self.marks: list[Mark] = []
+        self._target_marks: tuple[int, ...] | None = None
         self._t = 0
 
     @property
@@ -171,8 +172,52 @@ class VlmPlanner:
         return self.annotate(frame, obs)[0]
 
     def _scene(self, obs: dict) -> dict:
-        return {"furniture": self.spec.name, "corner": [float(x) for x in np.asarray(obs["stabilize_target"])[:2]],
-                "table_z": 0.0, "n_legs": len(self.spec.targets), "n_contacts": self.spec.n_contacts}
+        out = {"furniture": self.spec.name, "corner": [float(x) for x in np.asarray(obs["stabilize_target"])[:2]],
+               "table_z": 0.0, "n_legs": len(self.spec.targets), "n_contacts": self.spec.n_contacts}
+        if self._target_marks is not None:
+            out["target_marks"] = list(self._target_marks)
+        return out
+
+    def _find_targets(self) -> None:
+        """When the furniture assembles fewer legs than lie in the scene (one_leg: leg4 only),
+        name the marks of the legs to assemble: the task's instruction, as a user would give it
+        ("assemble the leg marked 7"). ``None`` when every leg is to be assembled."""
+        legs = [p for p in range(self.spec.n_parts) if self.spec.parts[p].name != self.spec.base]
+        targets = {self.spec.part_id(n) for n in self.spec.targets}
+        if set(legs) <= targets:
+            self._target_marks = None
+            return
+        found = []
+        for m in self.marks:
+            if m.kind != "region":
+                continue
+            if m.label is not None:
+                part = m.label - 1
+            else:
+                try:
+                    part = ground_by_pose(m, np.asarray(self._obs["parts"])[:, :3])
+                except S.AnswerError:
+                    continue
+            if part in targets:
+                found.append(m.id)
+        if len(found) != len(targets):
+            raise ValueError(f"{self.spec.name}: the legs to assemble ({sorted(self.spec.targets)}) are not all "
+                             f"visible to the {self.config.camera!r} camera; found marks {found}")
+        self._target_marks = tuple(sorted(found))
+
+    def _task_note(self) -> str:
+        if self._target_marks is None:
+            return ""
+        if self.config.use_marks:
+            which = ", ".join(str(i) for i in self._target_marks)
+            return (f"In this task only the leg(s) marked {which} are to be assembled; the other legs stay "
+                    f"where they are, and the task is done when {len(self._target_marks)} leg(s) are screwed.")
+        pts = []
+        for i in self._target_marks:
+            m = next(x for x in self.marks if x.id == i)
+            pts.append(f"[{int(round((m.bbox[0] + m.bbox[2]) / 2))}, {int(round((m.bbox[1] + m.bbox[3]) / 2))}]")
+        return (f"In this task only the leg(s) at pixel(s) {', '.join(pts)} in the first image are to be "
+                f"assembled; the other legs stay where they are.")
 
     def _context(self) -> S.AnswerContext:
         W, H = self._frame.rgb.shape[1], self._frame.rgb.shape[0]
@@ -188,7 +233,8 @@ class VlmPlanner:
         targets = self._p["targets_marks" if self.config.use_marks else "targets_points"].substitute(width=W, height=H)
         text = self._p["system"].substitute(furniture=self.spec.name, n_contacts=self.spec.n_contacts,
                                             n_legs=len(self.spec.targets), targets=targets.strip())
-        return VlmMessage("system", text)
+        note = self._task_note()
+        return VlmMessage("system", text + ("\n" + note if note else ""))
 
     # -------------------------------------------------------------- asking
     def _ask(self, kind: str, messages: list[VlmMessage], facts: dict, parse, record: PlanStep):
@@ -213,6 +259,7 @@ class VlmPlanner:
         VLM-PC, the whole plan)."""
         self.reset_state()
         _, img, facts = self.annotate(frame, obs)
+        self._find_targets()
         png = png_bytes(img)
         prompt = self._p["identify"].substitute()
         rec = PlanStep(0, "identify", png, facts, prompt)

@@ -333,6 +333,9 @@ class OfflineReasoner:
         top, grip, legs = self._classify(cur["regions"])
         if top is None:
             raise VlmError("offline reasoner: no region looks like a tabletop in this image")
+        only = request.facts.get("scene", {}).get("target_marks")
+        if only is not None:  # the task names the legs to assemble (one_leg)
+            legs = [r for r in legs if r["id"] in set(only)]
         return {"primary": top["id"], "secondary": sorted(r["id"] for r in legs),
                 "contacts": [h["id"] for h in cur["holes"]], "gripper": None if grip is None else grip["id"]}
 
