@@ -1,7 +1,8 @@
 """Copy the exported models of a policy folder into checkpoints/<name>/ with a manifest.
 
-    python scripts/ship_checkpoints.py --policy runs/qdp_cpu --name qdp_cpu_one_leg \
-        --store data/one_leg_med.zarr
+    python scripts/ship_checkpoints.py --policy runs/qdp_sq --name qdp_cpu_square_table \
+        --store data/square_table_med.zarr \
+        --collect "qdp collect --furniture square_table --episodes 300 --randomness med --seed 0 --workers 2 --out data/square_table_med.zarr"
 
 Weights are stored in float16 (half the size; the models load them into float32). The manifest
 records, per model, the command that trains it, its training step, size and the
@@ -28,11 +29,11 @@ MODELS = {
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", default="runs/qdp_cpu")
-    ap.add_argument("--name", default="qdp_cpu_one_leg")
-    ap.add_argument("--store", default="data/one_leg_med.zarr")
-    ap.add_argument("--collect", default="qdp collect --furniture one_leg --episodes 300 --randomness med --seed 0 "
-                                         "--workers 2 --out data/one_leg_med.zarr")
+    ap.add_argument("--policy", default="runs/qdp_sq")
+    ap.add_argument("--name", default="qdp_cpu_square_table")
+    ap.add_argument("--store", default="data/square_table_med.zarr")
+    ap.add_argument("--collect", default="qdp collect --furniture square_table --episodes 300 --randomness med "
+                                         "--seed 0 --workers 2 --out data/square_table_med.zarr")
     a = ap.parse_args()
     out = Path("checkpoints") / a.name
     manifest = {"collect": a.collect, "models": {}}

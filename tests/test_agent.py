@@ -108,3 +108,27 @@ def test_hierarchy_evaluation_resumes_and_refuses_another_config(tmp_path):
     assert json.loads(out.read_text())["episodes"] == 2
     with pytest.raises(ValueError, match="another configuration"):
         evaluate_hierarchy(HierarchyEvalConfig(**{**cfg.__dict__, "seed": 6}), out, progress=False)
+
+
+class _GivesUp:
+    """A low level whose terminal check says done at once, whatever the scene."""
+
+    def reset(self, seed=None):
+        pass
+
+    def act(self, obs, query):
+        from qdp.assembly.transforms import quat_to_mat
+        from qdp.sim.env import rot6d_action
+
+        return rot6d_action(obs["robot"]["ee_pos"], quat_to_mat(obs["robot"]["ee_quat"]), -1.0)
+
+    def done(self, obs, query):
+        return True
+
+
+def test_hierarchy_stops_when_the_levels_disagree(one_leg_env):
+    spec = one_leg_env.furniture
+    ep = _agent(spec, _GivesUp(), max_repeats=3).run_episode(one_leg_env, seed=0)
+    assert ep.outcome == "no_progress" and not ep.success
+    assert [q.name for q in ep.queries] == ["stabilize tabletop"] * 3
+    assert all(not q.success and q.policy_done for q in ep.queries)

@@ -70,7 +70,7 @@ def test_rerunning_a_finished_collection_adds_nothing_and_resuming_continues(sma
 def test_kill_with_sigkill_then_resume_loses_nothing_committed(tmp_path):
     path = tmp_path / "killed.zarr"
     cmd = [sys.executable, "-m", "qdp.cli.main", "collect", "--furniture", "one_leg", "--randomness", "low",
-           "--episodes", "4", "--workers", "1", "--quiet", "--out", str(path)]
+           "--episodes", "6", "--workers", "1", "--quiet", "--out", str(path)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300
     try:
@@ -79,7 +79,7 @@ def test_kill_with_sigkill_then_resume_loses_nothing_committed(tmp_path):
             try:
                 if DemoStore(path).n_episodes >= 1:
                     break
-            except StoreError:
+            except Exception:  # noqa: BLE001 -- absent or mid-write while we poll; the checks below are strict
                 pass
         time.sleep(1.3)  # let it get into the middle of the next episode
     finally:
@@ -87,15 +87,15 @@ def test_kill_with_sigkill_then_resume_loses_nothing_committed(tmp_path):
         proc.wait()
     killed = DemoStore(path, check_chunks=True)
     n_killed = killed.n_episodes
-    assert 1 <= n_killed < 4
+    assert 1 <= n_killed < 6
     committed = killed.step_array("sim_state").copy()
     seeds_before = killed.episode_array("seed").tolist()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     s = DemoStore(path, check_chunks=True)
-    assert s.n_episodes == 4
+    assert s.n_episodes == 6
     seeds = s.episode_array("seed").tolist()
-    assert len(set(seeds)) == 4 and seeds[:n_killed] == seeds_before
+    assert len(set(seeds)) == 6 and seeds[:n_killed] == seeds_before
     assert np.array_equal(s.step_array("sim_state")[: len(committed)], committed)
     for k in ("ee_pos", "action", "query", "transition"):
         assert s.root[f"data/{k}"].shape[0] == s.n_steps

@@ -35,7 +35,7 @@ class HierarchyEvalConfig:
         backend: planner backend: ``offline`` (the rule-based reasoner), or ``openai`` with
             ``model`` / ``base_url`` (OpenAI-compatible server; the key from ``$OPENAI_API_KEY``).
         episodes, seed: episodes ``seed, seed+1, ...``.
-        max_queries, max_steps: per-episode budgets (:class:`~qdp.agent.hierarchy.AgentConfig`).
+        max_queries, max_steps, max_repeats: per-episode budgets (:class:`~qdp.agent.hierarchy.AgentConfig`).
         workers: processes (one environment each).
     """
 
@@ -50,6 +50,7 @@ class HierarchyEvalConfig:
     seed: int = 20000
     max_queries: int = 30
     max_steps: int = 5000
+    max_repeats: int = 3
     workers: int = 2
 
     def __post_init__(self):
@@ -89,7 +90,8 @@ def _init_worker(cfg_d: dict) -> None:
     spec = env.furniture
     low = build_low_level(cfg.low_level, spec, cfg.checkpoints, seed=cfg.seed)
     planner = VlmPlanner(spec, _client(cfg), config=PlannerConfig())
-    _AGENT = (env, HierarchicalAgent(planner, low, AgentConfig(max_queries=cfg.max_queries, max_steps=cfg.max_steps)))
+    _AGENT = (env, HierarchicalAgent(planner, low, AgentConfig(max_queries=cfg.max_queries, max_steps=cfg.max_steps,
+                                                                   max_repeats=cfg.max_repeats)))
 
 
 def _run_one(seed: int) -> dict:
