@@ -128,7 +128,7 @@ class _GivesUp:
 
 def test_hierarchy_stops_when_the_levels_disagree(one_leg_env):
     spec = one_leg_env.furniture
-    ep = _agent(spec, _GivesUp(), max_repeats=3).run_episode(one_leg_env, seed=0)
+    ep = _agent(spec, _GivesUp(), max_failures=3).run_episode(one_leg_env, seed=0)
     assert ep.outcome == "no_progress" and not ep.success
     assert [q.name for q in ep.queries] == ["stabilize tabletop"] * 3
     assert all(not q.success and q.policy_done for q in ep.queries)

@@ -387,3 +387,18 @@ def test_cli_registers_and_reports_bad_backends(tmp_path, monkeypatch):
     a = ap.parse_args(["plan", "--variant", "w/o everything"])
     with pytest.raises(ValueError, match="unknown variant"):
         a.func(a)
+
+
+def test_offline_reasoner_prefers_a_standing_leg_and_another_after_a_failed_grasp():
+    from qdp.planner.vlm import OfflineReasoner
+
+    def region(i, ext):
+        return {"id": i, "lo": [0.0, 0.0, 0.0], "hi": list(ext), "visible": True}
+
+    up, flat = (0.03, 0.03, 0.086), (0.086, 0.03, 0.03)
+    req = VlmRequest("replan", [], {"current": {"regions": [region(1, flat), region(2, up), region(3, up)]}})
+    pick = OfflineReasoner._pick_leg
+    assert pick(req, [1, 2, 3], [])[0] == 2                       # leg 1 lies on its side
+    lid, why = pick(req, [1, 2, 3], [({}, {"skill": "grasp", "part": 2})])
+    assert lid == 3 and "failed" in why                            # leg 2's grasp just failed
+    assert pick(req, [1], [({}, {"skill": "grasp", "part": 1})])[0] == 1   # nothing else left

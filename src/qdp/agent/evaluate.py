@@ -35,7 +35,7 @@ class HierarchyEvalConfig:
         backend: planner backend: ``offline`` (the rule-based reasoner), or ``openai`` with
             ``model`` / ``base_url`` (OpenAI-compatible server; the key from ``$OPENAI_API_KEY``).
         episodes, seed: episodes ``seed, seed+1, ...``.
-        max_queries, max_steps, max_repeats: per-episode budgets (:class:`~qdp.agent.hierarchy.AgentConfig`).
+        max_queries, max_steps, max_failures: per-episode budgets (:class:`~qdp.agent.hierarchy.AgentConfig`).
         workers: processes (one environment each).
     """
 
@@ -50,7 +50,7 @@ class HierarchyEvalConfig:
     seed: int = 20000
     max_queries: int = 30
     max_steps: int = 5000
-    max_repeats: int = 3
+    max_failures: int = 4
     workers: int = 2
 
     def __post_init__(self):
@@ -91,7 +91,7 @@ def _init_worker(cfg_d: dict) -> None:
     low = build_low_level(cfg.low_level, spec, cfg.checkpoints, seed=cfg.seed)
     planner = VlmPlanner(spec, _client(cfg), config=PlannerConfig())
     _AGENT = (env, HierarchicalAgent(planner, low, AgentConfig(max_queries=cfg.max_queries, max_steps=cfg.max_steps,
-                                                                   max_repeats=cfg.max_repeats)))
+                                                                   max_failures=cfg.max_failures)))
 
 
 def _run_one(seed: int) -> dict:

@@ -32,8 +32,9 @@ from qdp.assembly.skills import Query, Skill
 OUTCOMES = ("success", "planner_done", "invalid_answer", "no_progress", "query_limit", "step_limit", "sim_unstable")
 """How an episode ends: ``success`` (the planner said done and the furniture is assembled),
 ``planner_done`` (it said done too early), ``invalid_answer`` (no acceptable planner answer),
-``no_progress`` (the same query failed ``max_repeats`` times in a row: the two levels disagree —
-typically the low level's estimate says a skill is done that the planner sees undone),
+``no_progress`` (``max_failures`` executed skills in a row failed: the low level cannot do what
+is asked — e.g. its estimate says a skill is done that the planner sees undone, or every leg
+left has fallen over, which the demonstrations never grasp),
 ``query_limit`` / ``step_limit`` (budgets), ``sim_unstable``."""
 
 
@@ -49,8 +50,8 @@ class AgentConfig:
         clear_view: move the empty hand up out of the image before the planner looks.
         track_every: during grasp and insert (the skills that carry a leg far) give the planner's
             mask tracker a frame every this many steps, so mark ids stay with their parts (0: never).
-        max_repeats: end the episode (``no_progress``) when the same query has failed this many
-            times in a row.
+        max_failures: end the episode (``no_progress``) when this many executed skills in a row
+            have failed (by the simulator's predicates).
     """
 
     max_queries: int = 30
@@ -58,13 +59,13 @@ class AgentConfig:
     skill_timeouts: dict | None = None
     clear_view: bool = True
     track_every: int = 10
-    max_repeats: int = 3
+    max_failures: int = 4
 
     def __post_init__(self):
         if self.max_queries < 1 or self.max_steps < 1:
             raise ValueError(f"max_queries and max_steps must be >= 1, got {self.max_queries}, {self.max_steps}")
-        if self.max_repeats < 1:
-            raise ValueError(f"max_repeats must be >= 1, got {self.max_repeats}")
+        if self.max_failures < 1:
+            raise ValueError(f"max_failures must be >= 1, got {self.max_failures}")
         if self.track_every < 0:
             raise ValueError(f"track_every must be >= 0, got {self.track_every}")
 
@@ -227,8 +228,8 @@ class HierarchicalAgent:
                 obs = clear_view(env, obs)
             if observer is not None:
                 observer.on_skill_end(rec, env, obs)
-            tail = ep.queries[-cfg.max_repeats:]
-            if len(tail) == cfg.max_repeats and all(r.name == rec.name and not r.success for r in tail):
+            tail = ep.queries[-cfg.max_failures:]
+            if len(tail) == cfg.max_failures and not any(r.success for r in tail):
                 ep.outcome = "no_progress"
                 break
         return self._finish(ep, spec, obs, t0)

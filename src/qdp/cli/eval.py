@@ -13,7 +13,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      furniture=args.furniture, randomness=args.randomness, rollouts=args.rollouts,
                      repetitions=args.repetitions, envs=args.envs, workers=args.workers, seed=args.seed,
                      breakdown=args.breakdown, checkpoint_step=args.checkpoint_step,
-                     encoder_step=args.encoder_step)
+                     encoder_step=args.encoder_step, action_steps=args.action_steps)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -32,6 +32,7 @@ def _cmd_eval_hierarchy(args: argparse.Namespace) -> int:
                               checkpoints=None if args.low_level == "expert" else args.checkpoints,
                               backend=args.backend, model=args.model, base_url=args.base_url, episodes=args.episodes,
                               seed=args.seed, max_queries=args.max_queries, max_steps=args.max_steps,
+                              max_failures=args.max_failures,
                               workers=args.workers)
     out = args.out or f"results/hierarchy/{cfg.low_level}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate_hierarchy(cfg, out, progress=not args.quiet)
@@ -55,6 +56,8 @@ def register(sub) -> None:
     h.add_argument("--seed", type=int, default=20_000, help="episodes use seeds seed, seed+1, ...")
     h.add_argument("--max-queries", type=int, default=30, help="planner decisions per episode")
     h.add_argument("--max-steps", type=int, default=5000, help="control steps per episode")
+    h.add_argument("--max-failures", type=int, default=4,
+                   help="end an episode after this many failed skills in a row (simulator's verdict)")
     h.add_argument("--workers", type=int, default=2)
     h.add_argument("--out", default=None, help="results JSON (default results/hierarchy/<low>_<furniture>_<rand>.json)")
     h.add_argument("--quiet", action="store_true")
@@ -78,6 +81,8 @@ def register(sub) -> None:
     e.add_argument("--checkpoint-step", type=int, default=None, help="evaluate the EMA weights of checkpoint step N")
     e.add_argument("--encoder-step", type=int, default=None,
                    help="pair the decoders' checkpoint with this encoder checkpoint (default: the same step)")
+    e.add_argument("--action-steps", type=int, default=None,
+                   help="QDP: actions executed per chunk (default: the decoders' n_action_steps, 8)")
     e.add_argument("--videos", type=int, default=0, help="also record this many roll-outs as MP4")
     e.add_argument("--video-dir", default=None)
     e.add_argument("--out", default=None, help="results JSON (default results/eval/<name>_<furniture>_<randomness>.json)")

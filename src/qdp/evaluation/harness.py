@@ -52,6 +52,8 @@ class EvalConfig:
     checkpoint_step: int | None = None
     encoder_step: int | None = None
     kick_speed: float = 0.15
+    action_steps: int | None = None
+    """QDP: actions executed per chunk before the next is sampled (default: the decoders' 8)."""
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -116,7 +118,7 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
         if enc is not None:
             cs = SyntheticCloud(spec, n_points=enc.cfg.n_points, table=enc.cfg.table, shape_variant=shape_variant,
                                 seed=cfg.seed)
-        return QdpPolicy(spec, decs, enc, cloud_source=cs, seed=cfg.seed, n_envs=n)
+        return QdpPolicy(spec, decs, enc, cloud_source=cs, seed=cfg.seed, n_envs=n, action_steps=cfg.action_steps)
 
     return make
 
@@ -310,7 +312,9 @@ def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     mine = {k: v for k, v in asdict(cfg).items() if k not in ("envs", "workers")}
     if cfg_file.is_file():
         theirs = json.loads(cfg_file.read_text())
-        if theirs != json.loads(json.dumps(mine)):
+        # a field added since (left at its default, None) does not make an older folder foreign
+        mine_cmp = {k: v for k, v in json.loads(json.dumps(mine)).items() if not (v is None and k not in theirs)}
+        if theirs != mine_cmp:
             raise ValueError(f"{folder} holds episodes of another evaluation configuration; "
                              f"use another --out or delete that folder")
     folder.mkdir(parents=True, exist_ok=True)

@@ -252,8 +252,9 @@ class OfflineReasoner:
     Rules of choice: done if every leg is screwed; else stabilize if the tabletop is out of
     the corner; else insert a held leg into
     the free hole with the lowest mark id (w/o marks: the leftmost free hole); else screw an
-    inserted leg; else grasp the free leg with the lowest mark id (w/o marks: the leftmost);
-    else done.
+    inserted leg; else grasp the free leg with the lowest mark id (w/o marks: the leftmost) —
+    with marks preferring legs that stand upright and, when the previous decision was a grasp
+    whose leg is still on the table (it failed), another leg; else done.
     """
 
     name = "offline-rule-based-reasoner"
@@ -411,12 +412,43 @@ class OfflineReasoner:
         elif n_screwed >= scene["n_legs"]:
             act = ("done", None, None, "every leg is screwed")
         elif any(s == "on_table" for s in states.values()) and free_holes:
-            lid = min(k for k, s in states.items() if s == "on_table")
-            act = ("grasp", lid, None, f"leg {lid} is still on the table")
+            lid, why = self._pick_leg(request, [k for k, s in states.items() if s == "on_table"], history)
+            act = ("grasp", lid, None, f"leg {lid} is still on the table{why}")
         else:
             act = ("done", None, None, "no leg left that I can act on")
         return {"reasoning": act[3], "progress": progress, "perturbation": "; ".join(notes) or None,
                 "skill": act[0], "part": act[1], "contact": act[2]}
+
+    @staticmethod
+    def _pick_leg(request: VlmRequest, on_table: list, history) -> tuple:
+        """The leg to grasp among those on the table: the lowest mark id, preferring legs that
+        stand upright (a fallen leg lies flat: wider than tall in the image's depth extent) and
+        avoiding the leg of the previous decision when that was a grasp and the leg is still on
+        the table (the grasp failed). Falls back to any leg on the table."""
+        regions = {r["id"]: r for r in request.facts["current"]["regions"]}
+
+        def standing(k):
+            r = regions.get(k)
+            if r is None:
+                return False
+            ext = np.subtract(r["hi"], r["lo"])
+            return bool(ext[2] > max(ext[0], ext[1]))
+
+        failed = None
+        if history:
+            last = history[-1][1]
+            if last.get("skill") == "grasp" and last.get("part") in on_table:
+                failed = last["part"]
+        for pool, why in (([k for k in on_table if standing(k) and k != failed], ""),
+                          ([k for k in on_table if k != failed], ""), (on_table, "")):
+            if pool:
+                lid = min(pool)
+                if failed is not None and lid != failed:
+                    why = f"; the grasp of leg {failed} failed, so I try another leg"
+                elif not standing(lid):
+                    why = " (lying on its side)"
+                return lid, why
+        raise VlmError("offline reasoner: no leg on the table to grasp")
 
     def _plan_marks(self, request: VlmRequest) -> dict:
         ident, scene, holes, in_corner, _, legs = self._scene_marks(request)

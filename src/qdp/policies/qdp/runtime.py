@@ -38,7 +38,10 @@ class TerminalConfig:
     leg held (opening 0.032 m) and lifted ~0.15 m (the check waits for 0.13 m: stopping at a
     lower lift hands insert a state its decoder never saw, and it then missed the hole); insert with the leg 0.051 m above the hole, the
     gripper open and the hand 0.055 m above the leg's origin; screw with the leg seated (0.031–0.036
-    m above the hole), the gripper open and the hand lifted off.
+    m above the hole), the gripper open and the hand lifted off. The screw check waits for an
+    estimated 0.043 m, halfway between inserted (0.051) and seated: with the encoder's ~5 mm
+    error at screw a 0.037 m check often never fired, and the decoder kept turning the tightened
+    leg for the whole time-out, dragging the tabletop 10–27 cm out of the fixture.
     """
 
     stabilize_pos: float = 0.010
@@ -51,7 +54,7 @@ class TerminalConfig:
     insert_xy: float = 0.006
     insert_height: float = 0.056
     insert_clearance: float = 0.045
-    screw_height: float = 0.037
+    screw_height: float = 0.043
     screw_clearance: float = 0.055
     timeouts: dict = field(default_factory=lambda: {Skill.STABILIZE: 300, Skill.GRASP: 150, Skill.INSERT: 150,
                                                     Skill.SCREW: 450})
@@ -116,6 +119,11 @@ class QdpPolicy:
         self.terminal = terminal
         self.device = torch.device(device)
         self.inference_steps = inference_steps
+        if action_steps is not None:
+            most = min(d.cfg.horizon - d.cfg.n_obs_steps + 1 for d in self.decoders.values())
+            if not 1 <= action_steps <= most:
+                raise ValueError(f"action_steps must be between 1 and {most} (horizon - observation steps + 1), "
+                                 f"got {action_steps}")
         self.action_steps = action_steps
         self.seed = seed
         self.n_envs = n_envs
