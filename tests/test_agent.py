@@ -86,6 +86,8 @@ def test_demo_cli_refuses_bad_arguments(capsys):
     assert "unknown task 'chair'" in capsys.readouterr().err
     assert main(["demo", "--episodes", "0", "--no-video"]) == 2
     assert "episodes must be at least 1" in capsys.readouterr().err
+    assert main(["demo", "--size", "96x72", "--no-video"]) == 2
+    assert "at least 160x120" in capsys.readouterr().err
     assert main(["demo", "--checkpoints", "/nonexistent/ckpt", "--no-video"]) == 2
     assert "does not exist" in capsys.readouterr().err
 
@@ -108,6 +110,12 @@ def test_hierarchy_evaluation_resumes_and_refuses_another_config(tmp_path):
     assert json.loads(out.read_text())["episodes"] == 2
     with pytest.raises(ValueError, match="another configuration"):
         evaluate_hierarchy(HierarchyEvalConfig(**{**cfg.__dict__, "seed": 6}), out, progress=False)
+    from qdp.agent.evaluate import markdown_table
+
+    md = markdown_table([res2])
+    assert "| scripted expert | 0.00 |" in md and "1.00 (2/2)" in md  # two stabilizes, both done
+    with pytest.raises(ValueError, match="not a qdp eval-hierarchy"):
+        markdown_table([{"schema": "qdp-eval"}])
 
 
 class _GivesUp:

@@ -240,7 +240,7 @@ def test_runtime_executes_chunks_of_eight_and_times_out(tiny_policy, one_leg_env
 
 
 def test_terminal_check_on_true_states_agrees_with_the_expert(tiny_policy, one_leg_env):
-    """After the scripted expert stabilizes and grasps, QDP-A's terminal checks say done."""
+    """After each skill of the scripted expert, QDP-A's terminal check of that skill says done."""
     from qdp.expert.policy import ExpertPolicy, task_queries
 
     root, _ = tiny_policy
@@ -251,10 +251,13 @@ def test_terminal_check_on_true_states_agrees_with_the_expert(tiny_policy, one_l
     hole = 0
     queries = task_queries(spec, [(spec.part_id(spec.targets[0]), hole)])
     expert = ExpertPolicy(spec, seed=1)
-    for q in queries[:2]:
+    for q in queries:
         assert not pol.done(obs, q)
         pol.act(obs, q)  # QDP-A sees the state at the skill's start
-        for _ in range(400):
+        if q.skill == Skill.SCREW:  # an inserted, unscrewed leg is not judged screwed
+            pol.slots[0].last = pol.estimate([obs], [q])[0]
+            assert not pol.done(obs, q)
+        for _ in range(600):
             if expert.done(obs, q):
                 break
             obs, *_ = one_leg_env.step(expert.act(obs, q))

@@ -183,4 +183,38 @@ def evaluate_hierarchy(cfg: HierarchyEvalConfig, out: str | Path, progress: bool
     return res
 
 
-__all__ = ["HierarchyEvalConfig", "evaluate_hierarchy", "read_episodes", "summarize"]
+LOW_LEVEL_LABELS = {"qdp": "QDP (encoder + decoders)", "qdp-a": "QDP-A (true states)", "bc": "BC", "dp3": "DP3",
+                    "expert": "scripted expert"}
+
+
+def markdown_table(results: list[dict]) -> str:
+    """One row per results dict of :func:`evaluate_hierarchy`: legs assembled (share of episodes
+    with at least k legs), per-attempt skill success, median steps and outcomes."""
+    if not results:
+        raise ValueError("no hierarchy results to tabulate")
+    for r in results:
+        if r.get("schema") != "qdp-eval-hierarchy":
+            raise ValueError(f"not a qdp eval-hierarchy results file (schema {r.get('schema')!r})")
+    n_t = max(len(r["legs_assembled_at_least"]) for r in results)
+    head = ["low level (offline planner)", *[f"≥ {k} leg{'s' if k > 1 else ''}" for k in range(1, n_t + 1)],
+            "stabilize", "grasp", "insert", "screw", "median steps", "outcomes"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + [":---:"] * (len(head) - 1)) + "|"]
+    for r in results:
+        c = r["config"]
+        legs = [f"{r['legs_assembled_at_least'].get(str(k), 0.0):.2f}" for k in range(1, n_t + 1)]
+        sk = []
+        for s in ("stabilize", "grasp", "insert", "screw"):
+            v = r["per_skill"][s]
+            sk.append("—" if not v["attempts"] else f"{v['success_rate']:.2f} ({v['successes']}/{v['attempts']})")
+        outc = ", ".join(f"{k} {v}" for k, v in r["outcomes"].items() if v)
+        lines.append("| " + " | ".join([LOW_LEVEL_LABELS.get(c["low_level"], c["low_level"]), *legs, *sk,
+                                        f"{r['steps_per_episode']['median']:.0f}", outc]) + " |")
+    c0 = results[0]["config"]
+    lines.append("")
+    lines.append(f"{c0['furniture']}, randomness {c0['randomness']}, {results[0]['episodes']} episodes (seeds "
+                 f"{c0['seed']}–{c0['seed'] + c0['episodes'] - 1}); skill columns: success per executed attempt "
+                 f"(successes/attempts, by the simulator's predicates).")
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["HierarchyEvalConfig", "evaluate_hierarchy", "markdown_table", "read_episodes", "summarize"]

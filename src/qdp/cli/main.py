@@ -12,6 +12,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from qdp.cli.plan import client_factory
 
     size = tuple(int(v) for v in args.size.lower().split("x"))[::-1]  # WxH -> (H, W)
+    if len(size) != 2 or size[0] < 120 or size[1] < 160:
+        raise ValueError(f"--size {args.size}: give WxH of at least 160x120 (smaller images lose the planner's "
+                         f"marks of the legs)")
     tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
     for t in tasks:
         if t not in ("one_leg", "square_table"):
@@ -98,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--checkpoints", default="checkpoints/qdp_cpu_square_table",
                    help="model folder (encoder/, decoder_<skill>/; bc/ or dp3/ for the baselines)")
     d.add_argument("--camera", default="front", help="the planner's camera (also the video's)")
-    d.add_argument("--size", default="320x240", help="camera image size WxH")
+    d.add_argument("--size", default="320x240", help="camera image size WxH (at least 160x120)")
     d.add_argument("--video-every", type=int, default=4, help="render a video frame every N control steps")
     d.add_argument("--no-video", action="store_true", help="skip the videos (summary only; much faster)")
     d.add_argument("--quiet", action="store_true")

@@ -62,6 +62,26 @@ def _cmd_sankey(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_hierarchy(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from qdp.agent.evaluate import markdown_table
+
+    rows = []
+    for f in args.results:
+        try:
+            rows.append(json.loads(Path(f).read_text()))
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read hierarchy results {f}: {e}") from None
+    md = markdown_table(rows)
+    md += f"\nMade by `qdp report hierarchy {' '.join(args.results)}`.\n"
+    print(md)
+    if args.out:
+        Path(args.out).write_text(md)
+    return 0
+
+
 def register(subparsers) -> None:
     """Add ``qdp report {table,curves,sankey}`` to an argparse sub-parsers object."""
     rp = subparsers.add_parser("report", help="tables and figures of the evaluation from its results JSON")
@@ -81,6 +101,11 @@ def register(subparsers) -> None:
     c.add_argument("--out", required=True, help="PNG to write")
     c.add_argument("--title", default=None)
     c.set_defaults(func=_cmd_curves)
+
+    h = sub.add_parser("hierarchy", help="table (Markdown) of qdp eval-hierarchy results files")
+    h.add_argument("results", nargs="+")
+    h.add_argument("--out", default=None, help="also write the Markdown to this file")
+    h.set_defaults(func=_cmd_hierarchy)
 
     s = sub.add_parser("sankey", help="Sankey PNG of success/failure flows through the skills")
     s.add_argument("result", help="one qdp eval results JSON file (with its episodes)")

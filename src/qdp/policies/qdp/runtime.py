@@ -38,10 +38,12 @@ class TerminalConfig:
     leg held (opening 0.032 m) and lifted ~0.15 m (the check waits for 0.13 m: stopping at a
     lower lift hands insert a state its decoder never saw, and it then missed the hole); insert with the leg 0.051 m above the hole, the
     gripper open and the hand 0.055 m above the leg's origin; screw with the leg seated (0.031–0.036
-    m above the hole), the gripper open and the hand lifted off. The screw check waits for an
-    estimated 0.043 m, halfway between inserted (0.051) and seated: with the encoder's ~5 mm
-    error at screw a 0.037 m check often never fired, and the decoder kept turning the tightened
-    leg for the whole time-out, dragging the tabletop 10–27 cm out of the fixture.
+    m above the hole), the gripper open and the hand lifted off.
+    Known limit of the screw check: once the leg is seated the encoder's estimate of its height can be
+    several millimetres high and the decoder rarely lifts the hand off, so with the encoder the check
+    often does not fire and the decoder turns the tightened leg until the time-out, which can drag
+    the tabletop out of the fixture. A looser height (0.043 m) without the lift-off fired early on
+    true states (QDP-A: partly screwed legs), so the thresholds stay where the expert ends.
     """
 
     stabilize_pos: float = 0.010
@@ -54,7 +56,7 @@ class TerminalConfig:
     insert_xy: float = 0.006
     insert_height: float = 0.056
     insert_clearance: float = 0.045
-    screw_height: float = 0.043
+    screw_height: float = 0.037
     screw_clearance: float = 0.055
     timeouts: dict = field(default_factory=lambda: {Skill.STABILIZE: 300, Skill.GRASP: 150, Skill.INSERT: 150,
                                                     Skill.SCREW: 450})
