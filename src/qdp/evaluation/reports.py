@@ -350,8 +350,9 @@ def _protocol(rows: list[dict]) -> str:
     furn = span("furniture")
     return (f"{furn}, randomness {span('randomness')}; mean ± std over {span('repetitions')} repetitions × "
             f"{span('rollouts')} roll-outs; per-skill success is chained (given the previous skill "
-            f"succeeded); {DASH}: skill not attempted in that setting; **bold**: best of each column over "
-            f"the methods and ablations.")
+            f"succeeded); {DASH}: skill not attempted in that setting"
+            + ("; **bold**: best of each column over the methods and ablations." if any(row_key(r) for r in rows)
+               else " (rows outside the paper's: nothing in bold)."))
 
 
 def paper_table(rows: list[dict], paper: bool = True, command: str | None = None) -> str:
