@@ -8,8 +8,9 @@ import argparse
 import json
 
 
-def _client_factory(args: argparse.Namespace):
-    """A function returning a fresh VLM client for the chosen backend (and recording)."""
+def client_factory(args: argparse.Namespace):
+    """A function returning a fresh VLM client for the chosen backend (and recording); shared with
+    ``qdp demo``."""
     from qdp.planner.vlm import OfflineReasoner, OpenAIClient, RecordReplayClient
 
     if args.backend == "replay":
@@ -48,11 +49,6 @@ def add_vlm_backend(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recording", default=None, help="folder to replay (--backend replay)")
 
 
-def client_factory(args: argparse.Namespace):
-    """Public name of the backend factory (for ``qdp demo``)."""
-    return _client_factory(args)
-
-
 def _add_backend(p: argparse.ArgumentParser) -> None:
     add_vlm_backend(p)
     p.add_argument("--camera", default="front")
@@ -74,7 +70,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     cfg = dict(VARIANTS[args.variant])
     if args.history is not None:
         cfg["history"] = args.history
-    make = _client_factory(args)
+    make = client_factory(args)
     env = AssemblyEnv(furniture="square_table", randomness=args.randomness, max_episode_steps=10**7)
     world = EpisodeWorld(env, args.seed, args.scenario, args.camera, args.skill_retries)
     planner = VlmPlanner(world.spec, make(), config=PlannerConfig(camera=args.camera, **cfg))
@@ -98,7 +94,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise ValueError(f"unknown scenario {s!r}; choose from {SCENARIOS}")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    res = evaluate(_client_factory(args), variants, scenarios, args.episodes, seed=args.seed,
+    res = evaluate(client_factory(args), variants, scenarios, args.episodes, seed=args.seed,
                    retries=args.skill_retries, camera=args.camera,
                    progress=None if args.quiet else (lambda m: print(m, flush=True)))
     out = Path(args.out)
