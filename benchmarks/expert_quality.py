@@ -34,7 +34,7 @@ def run_one(args: tuple[str, str, int]) -> dict:
         _ENV = {"key": key, "env": AssemblyEnv(furniture=furniture, randomness=randomness)}
     env = _ENV["env"]
     obs, _ = env.reset(seed=seed)
-    order = random_assembly_order(env.furniture, np.random.default_rng(seed))
+    order = random_assembly_order(env.furniture, np.random.default_rng(seed), parts=obs["parts"])
     policy = ExpertPolicy(env.furniture, seed=seed)
     res, _ = run_task(env, policy, task_queries(env.furniture, order), seed=seed, order=order, obs=obs)
     return res.as_dict()

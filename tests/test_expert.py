@@ -75,3 +75,82 @@ def test_expert_recovers_when_the_tabletop_is_pushed_during_insertion(env):
     assert skill_succeeded(spec, obs, ins)
     res, obs = run_task(env, policy, [Query(Skill.SCREW, leg, hole)], seed=1, order=[(leg, hole)], obs=obs)
     assert res.outcomes[0].success
+
+
+def _standing(x: float, y: float, yaw: float = 0.0) -> np.ndarray:
+    """A pose row (position, quaternion wxyz) of a leg standing on the table."""
+    from qdp.assembly.transforms import mat_to_quat, rot_z
+
+    up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # leg y axis up
+    return np.concatenate([[x, y, 0.05625], mat_to_quat(rot_z(yaw) @ up)])
+
+
+def _crowded_layout() -> np.ndarray:
+    """leg1 with neighbours 50 mm away on three sides: leg2 (+x), leg3 (+y), leg4 (-x)."""
+    top = np.concatenate([[0.62, 0.1, 0.0156], _standing(0, 0)[3:]])
+    return np.stack([top, _standing(0.50, -0.15), _standing(0.55, -0.15), _standing(0.50, -0.10),
+                     _standing(0.45, -0.15)])
+
+
+def test_grasp_room_sees_the_fingers_sweep_and_orders_wait_for_a_crowded_leg():
+    from qdp.expert.fsm import CLEARANCE_WANTED, grasp_room
+    from qdp.expert.policy import order_executable
+
+    spec, parts = square_table(), _crowded_layout()
+    # Closing along x hits leg2 / leg4, along y (or up to 30 degrees off) sweeps into leg3.
+    assert grasp_room(spec, parts, 1, skip={0}) < 0
+    # With leg3 gone, the fingers close along y between leg2 and leg4 with room to spare.
+    assert grasp_room(spec, parts, 1, skip={0, 3}) > CLEARANCE_WANTED
+    assert not order_executable(spec, parts, [(1, 0), (2, 1), (3, 2), (4, 3)])
+    assert order_executable(spec, parts, [(3, 0), (1, 1), (2, 2), (4, 3)])
+    for s in range(5):
+        order = random_assembly_order(spec, np.random.default_rng(s), parts=parts)
+        assert order_executable(spec, parts, order)
+        assert [i for i, _ in order].index(3) < [i for i, _ in order].index(1)
+
+
+def test_order_check_never_changes_a_one_leg_draw():
+    from qdp.assembly import one_leg
+
+    spec, parts = one_leg(), _crowded_layout()
+    for s in range(5):  # leg4 alone: whether or not it is crowded, the first draw stands
+        assert random_assembly_order(spec, np.random.default_rng(s), parts=parts) == \
+            random_assembly_order(spec, np.random.default_rng(s))
+
+
+def test_grasp_of_a_crowded_leg_leaves_its_neighbour_standing():
+    """Seed 66 (medium): leg3 stands 49 mm from leg4, diagonally. Closing face-aligned on leg4
+    swept a finger into leg3 and knocked it over; the expert now closes 20-30 degrees off."""
+    env = AssemblyEnv(furniture="square_table", randomness="med")
+    try:
+        obs, _ = env.reset(seed=66)
+        spec = env.furniture
+        leg, nb = spec.part_id("leg4"), spec.part_id("leg3")
+        assert np.linalg.norm(obs["parts"][leg, :2] - obs["parts"][nb, :2]) < 0.055
+        policy = ExpertPolicy(spec, seed=66)
+        q = Query(Skill.GRASP, leg, NO_CONTACT)
+        res, obs = run_task(env, policy, [q], seed=66, order=[(leg, 0)], obs=obs)
+        assert res.outcomes[0].success
+        assert obs["parts"][nb, 2] > 0.05, "the neighbouring leg was knocked over"
+    finally:
+        env.close()
+
+
+def test_screw_runs_until_the_leg_is_seated_not_just_inside_the_tolerance():
+    from qdp.assembly import predicates as P
+    from qdp.assembly.transforms import rot_y
+    from qdp.expert.fsm import Screw
+
+    spec = square_table()
+    top = np.eye(4)
+    leg, hole = spec.part_id("leg2"), spec.contact_id("hole1")
+    seated = spec.assembled_rel_pose("leg2", "hole1")
+    state = P.SceneState(
+        part_poses=np.stack([top] + [np.eye(4)] * 4), ee_pose=np.eye(4), gripper_width=0.0,
+        finger_contact=np.zeros((5, 2), bool), engaged=np.full(4, -1), table_height=0.0,
+        stabilize_target=top)
+    for turn_deg, tight in ((0.0, True), (6.0, True), (15.0, False)):
+        state.part_poses[leg] = seated.copy()
+        state.part_poses[leg][:3, :3] = seated[:3, :3] @ rot_y(np.deg2rad(turn_deg))
+        assert P.is_assembled(spec, state, leg, hole)  # 15 degrees is inside FurnitureBench's 20
+        assert (P.seated_alignment(spec, state, leg, hole) >= Screw.SEATED_COS) == tight

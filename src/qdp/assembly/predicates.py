@@ -117,6 +117,16 @@ def is_assembled(spec: FurnitureSpec, state: SceneState, part: int, contact: int
     return within_assembly_tolerance(spec, rel, target, spec.parts[part].symmetry)
 
 
+def seated_alignment(spec: FurnitureSpec, state: SceneState, part: int, contact: int) -> float:
+    """Smallest column cosine between the part's rotation relative to the base and its
+    assembled one, over the part's symmetric rotations (1 when aligned exactly)."""
+    base = spec.part_id(spec.base)
+    rel = relative_pose(state.part_poses[base], state.part_poses[part])
+    target = spec.assembled_rel_pose(spec.parts[part].name, spec.contacts[contact].name)
+    return max(float(np.min(np.sum((rel[:3, :3] @ S) * target[:3, :3], axis=0)))
+               for S in _symmetric_rotations(spec.parts[part].symmetry))
+
+
 def assembled_pairs(spec: FurnitureSpec, state: SceneState) -> dict[int, int]:
     """``{part id: contact id}`` of every attachable part that is assembled somewhere."""
     out: dict[int, int] = {}

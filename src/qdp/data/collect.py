@@ -63,7 +63,7 @@ def record_episode(cfg: CollectConfig, seed: int) -> tuple[dict[str, np.ndarray]
     env = _env(cfg.furniture, cfg.randomness, cfg.robot)
     spec = env.furniture
     obs, _ = env.reset(seed=seed)
-    order = random_assembly_order(spec, np.random.default_rng(seed))
+    order = random_assembly_order(spec, np.random.default_rng(seed), parts=obs["parts"])
     policy = ExpertPolicy(spec, seed=seed)
     jitter_rng = np.random.default_rng([seed, 1])
     rows: dict[str, list] = {k: [] for k in (

@@ -43,7 +43,7 @@ def default_setup(env, seed: int):
 
     spec = env.unwrapped.furniture
     obs, _ = env.reset(seed=seed)
-    order = random_assembly_order(spec, np.random.default_rng(seed))
+    order = random_assembly_order(spec, np.random.default_rng(seed), parts=obs["parts"])
     return obs, task_queries(spec, order), order
 
 

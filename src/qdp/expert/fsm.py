@@ -263,6 +263,86 @@ class Stabilize(SkillMachine):
 
 
 # ================================================================================== grasp
+# Footprint swept by each finger as it closes (m), measured on the Panda's finger collision
+# geometry: from the open finger's outer face (66 mm from the tool centre along the closing
+# direction) in to where its pads meet the part, and 20 mm either side across.
+FINGER_OUTER, FINGER_HALF_ACROSS = 0.066, 0.020
+# Tool yaws tried around each face-aligned one: a square leg closed on up to 30 degrees off its
+# faces turns into the pads (it stands on a low-friction table), so a crowded leg can still be
+# taken between its neighbours instead of knocking one over.
+YAW_OFFSETS = np.deg2rad(np.arange(-30.0, 31.0, 5.0))
+CLEARANCE_WANTED = 0.004  # m of room between the closing fingers and any other part
+
+
+def part_footprints(spec: FurnitureSpec, parts: np.ndarray, skip: set[int], above_z: float) -> list[np.ndarray]:
+    """``(K, 2)`` xy points covering the footprint of every part not in ``skip`` that reaches
+    above height ``above_z`` (its bounding box's faces, sampled and projected).
+
+    Args:
+        parts: ``(P, 7)`` part poses (position, quaternion wxyz), m.
+    """
+    g = np.linspace(-1.0, 1.0, 5)
+    a, b = (x.ravel() for x in np.meshgrid(g, g))
+    out = []
+    for i, row in enumerate(parts):
+        if i in skip:
+            continue
+        p = spec.parts[i]
+        h, c = np.asarray(p.half_extents), np.asarray(p.bbox_center)
+        faces = []
+        for ax in range(3):
+            o1, o2 = [k for k in range(3) if k != ax]
+            for sgn in (-1.0, 1.0):
+                pts = np.zeros((a.size, 3))
+                pts[:, ax] = sgn * h[ax]
+                pts[:, o1], pts[:, o2] = a * h[o1], b * h[o2]
+                faces.append(pts + c)
+        T = _pose(row)
+        world = np.concatenate(faces) @ T[:3, :3].T + T[:3, 3]
+        if world[:, 2].max() > above_z:
+            out.append(world[:, :2])
+    return out
+
+
+def finger_room(footprints: list[np.ndarray], centre: np.ndarray, yaw: float, inner: float) -> float:
+    """Smallest gap (m, negative when overlapping) between the area the two fingers sweep as
+    they close on a part of half-width ``inner`` at ``centre`` (xy) with tool yaw ``yaw``, and
+    the ``footprints``."""
+    u = np.array([-np.sin(yaw), np.cos(yaw)])  # closing axis
+    v = np.array([np.cos(yaw), np.sin(yaw)])
+    half = np.array([(FINGER_OUTER - inner) / 2, FINGER_HALF_ACROSS])
+    mid = (FINGER_OUTER + inner) / 2
+    gap = np.inf
+    for pts in footprints:
+        for sgn in (-1.0, 1.0):
+            rel = pts - (centre[:2] + sgn * mid * u)
+            local = np.abs(np.stack([rel @ u, rel @ v], axis=1)) - half
+            outside = np.linalg.norm(np.maximum(local, 0.0), axis=1)
+            inside = np.minimum(local.max(axis=1), 0.0)  # depth of points inside the sweep
+            gap = min(gap, float(np.min(outside + inside)))
+    return gap
+
+
+def grasp_options(spec: FurnitureSpec, parts: np.ndarray, part: int,
+                  skip: set[int] | None = None) -> list[tuple[float, float, float]]:
+    """Every candidate top-down grasp of leg ``part``: ``(room m, offset rad, tool yaw rad)``
+    for the four face-aligned yaws and :data:`YAW_OFFSETS` around each; parts in ``skip``
+    (besides ``part`` itself) are treated as absent."""
+    T = _pose(parts[part])
+    grasp_z = (T @ np.array([0.0, ExpertConfig.grasp_above, 0.0, 1.0]))[2]
+    footprints = part_footprints(spec, parts, {part} | (skip or set()), grasp_z - PAD_BELOW_TCP)
+    inner = spec.parts[part].half_extents[0]
+    leg_yaw = yaw_of(T[:3, :3])
+    return [(finger_room(footprints, T[:3, 3], leg_yaw + k * np.pi / 2 + off, inner), float(off),
+             float(leg_yaw + k * np.pi / 2 + off))
+            for k in range(4) for off in YAW_OFFSETS]
+
+
+def grasp_room(spec: FurnitureSpec, parts: np.ndarray, part: int, skip: set[int] | None = None) -> float:
+    """The most room (m) any candidate grasp of ``part`` leaves (:func:`grasp_options`)."""
+    return max(o[0] for o in grasp_options(spec, parts, part, skip))
+
+
 class Grasp(SkillMachine):
     """Pick a leg from above at the middle of its body, fingers on the pair of faces with
     the most clearance from the other parts, and lift it."""
@@ -276,42 +356,18 @@ class Grasp(SkillMachine):
         REOPEN = auto()
         DONE = auto()
 
-    # Open finger footprint (m): centre from the leg axis along the closing direction, and
-    # half-extents along the closing direction and across it (pads plus finger body).
-    FINGER_CENTRE, FINGER_HALF_CLOSING, FINGER_HALF_ACROSS = 0.052, 0.014, 0.024
-
-    def _finger_clearance(self, obs, centre: np.ndarray, yaw: float) -> float:
-        """Smallest gap (m) between the two open fingers, lowered around ``centre`` at tool
-        yaw ``yaw``, and any other part's footprint circle."""
-        u = np.array([-np.sin(yaw), np.cos(yaw)])  # closing axis
-        v = np.array([np.cos(yaw), np.sin(yaw)])
-        half = np.array([self.FINGER_HALF_CLOSING, self.FINGER_HALF_ACROSS])
-        gap = np.inf
-        for i, p in enumerate(obs["parts"]):
-            if i == self.part:
-                continue
-            r = np.hypot(*self.spec.parts[i].half_extents[::2])
-            for sgn in (-1.0, 1.0):
-                rel = p[:2] - (centre[:2] + sgn * self.FINGER_CENTRE * u)
-                local = np.abs(np.array([rel @ u, rel @ v])) - half
-                gap = min(gap, float(np.linalg.norm(np.maximum(local, 0.0))) - r)
-        return gap
-
     def _grasp_yaw(self, obs) -> float:
-        """The finger axis (one of the leg's two face pairs) with the most clearance from the
-        other parts; between near-equal ones, the smaller wrist turn."""
-        T = _pose(obs["parts"][self.part])
-        ee_R = quat_to_mat(obs["robot"]["ee_quat"])
-        yaw_now = yaw_of(ee_R @ R_DOWN.T)
-        leg_yaw = yaw_of(T[:3, :3])
-        best, best_score = None, -np.inf
-        for k in range(4):
-            yaw = leg_yaw + k * np.pi / 2
-            clearance = self._finger_clearance(obs, T[:3, 3], yaw)
-            score = min(clearance, 0.03) - 0.005 * abs(float(wrap_angle(yaw - yaw_now)))
-            if score > best_score:
-                best, best_score = yaw, score
-        return float(yaw_now + wrap_angle(best - yaw_now))
+        """Tool yaw for the grasp (:func:`grasp_options`): the smallest offset from
+        face-aligned that leaves the closing fingers ``CLEARANCE_WANTED`` of room, the smaller
+        wrist turn between equal ones; where none does, the one with the most room."""
+        yaw_now = yaw_of(quat_to_mat(obs["robot"]["ee_quat"]) @ R_DOWN.T)
+        options = grasp_options(self.spec, obs["parts"], self.part)
+        ok = [o for o in options if o[0] >= CLEARANCE_WANTED]
+        if ok:
+            yaw = min(ok, key=lambda o: (round(abs(o[1]), 6), abs(float(wrap_angle(o[2] - yaw_now)))))[2]
+        else:
+            yaw = max(options, key=lambda o: o[0])[2]
+        return float(yaw_now + wrap_angle(yaw - yaw_now))
 
     def update(self, obs: dict) -> None:
         Ph = self.Phase
@@ -481,8 +537,16 @@ class Screw(SkillMachine):
                 options.append((abs(yaw - yaw_now), yaw))
         return float(min(options)[1]) if options else float(yaw_now + wrap_angle(leg_yaw - yaw_now, np.pi / 2))
 
+    SEATED_COS = float(np.cos(np.deg2rad(8.0)))
+
     def _assembled(self, obs) -> bool:
-        return P.screwed(self.spec, P.scene_state_from_obs(obs), self.part, self.contact)
+        """Screwed *tight*: inside the assembly tolerance and turned to within 8 degrees of
+        the seated orientation. The tolerance alone (20 degrees) is met a quarter turn before
+        the leg seats; a leg left there drifts out of it while later legs are screwed."""
+        st = P.scene_state_from_obs(obs)
+        if not P.screwed(self.spec, st, self.part, self.contact):
+            return False
+        return P.seated_alignment(self.spec, st, self.part, self.contact) >= self.SEATED_COS
 
     def update(self, obs: dict) -> None:
         Ph = self.Phase

@@ -16,19 +16,46 @@ MACHINES: dict[Skill, type[SkillMachine]] = {
 
 
 def random_assembly_order(spec: FurnitureSpec, rng: np.random.Generator,
-                          assembled: dict[int, int] | None = None) -> list[tuple[int, int]]:
+                          assembled: dict[int, int] | None = None,
+                          parts: np.ndarray | None = None, tries: int = 50) -> list[tuple[int, int]]:
     """A random executable order: ``[(leg id, hole id), ...]`` for the task's target legs.
 
-    Any leg fits any hole; legs and holes already used in ``assembled`` are excluded.
+    Any leg fits any hole; legs and holes already used in ``assembled`` are excluded. Given
+    the scene's ``parts`` poses (``(P, 7)``), orders are drawn until one is *executable* by
+    the gripper (:func:`order_executable`: each leg, when its turn comes, can be closed on
+    without the fingers sweeping into a leg still standing beside it), at most ``tries``
+    times; if none is, the first draw is returned (so a one-leg task draws exactly as without
+    ``parts``).
     """
     assembled = assembled or {}
     legs = [spec.part_id(n) for n in spec.targets if spec.part_id(n) not in assembled]
     holes = [j for j in range(spec.n_contacts) if j not in assembled.values()]
     if len(holes) < len(legs):
         raise ValueError(f"{len(legs)} legs to assemble but only {len(holes)} free holes")
-    legs = list(rng.permutation(legs))
-    holes = list(rng.permutation(holes))[: len(legs)]
-    return [(int(i), int(j)) for i, j in zip(legs, holes)]
+    first = None
+    for _ in range(tries if parts is not None else 1):
+        order_legs = list(rng.permutation(legs))
+        order_holes = list(rng.permutation(holes))[: len(legs)]
+        order = [(int(i), int(j)) for i, j in zip(order_legs, order_holes)]
+        first = first or order
+        if parts is None or order_executable(spec, parts, order, assembled):
+            return order
+    return first
+
+
+def order_executable(spec: FurnitureSpec, parts: np.ndarray, order: list[tuple[int, int]],
+                     assembled: dict[int, int] | None = None) -> bool:
+    """Whether every leg of ``order``, when its turn comes (the legs before it gone, the
+    tabletop and assembled legs out of the way in the fixture corner), leaves the closing
+    fingers :data:`~qdp.expert.fsm.CLEARANCE_WANTED` of room from the legs still standing."""
+    from qdp.expert.fsm import CLEARANCE_WANTED, grasp_room
+
+    gone = {spec.part_id(spec.base)} | set((assembled or {}).keys())
+    for leg, _ in order:
+        if grasp_room(spec, parts, leg, skip=gone) < CLEARANCE_WANTED:
+            return False
+        gone.add(leg)
+    return True
 
 
 def task_queries(spec: FurnitureSpec, order: list[tuple[int, int]], stabilize: bool = True) -> list[Query]:
