@@ -302,3 +302,39 @@ def test_refinement_stage_trains_and_corrects_around_the_coarse_estimate(small_s
     assert enc.refiner is not None
     out = enc.estimate(torch.rand(2, cfg.n_points, 3), torch.rand(2, 10), torch.tensor([[2, 1, 0], [1, 2, -1]]))
     assert out["part_pos"].shape == (2, 3) and out["part_rot"].shape == (2, enc.rot_dim)
+
+
+def test_insert_keeps_the_leg_until_it_is_estimated_at_the_hole(tiny_policy, one_leg_env):
+    """The insert decoder cannot see whether the thread caught: an open-gripper action is held
+    closed while the leg is away from the hole, and passed through once it is there."""
+    from collections import deque
+
+    from qdp.expert.policy import ExpertPolicy, task_queries
+    from qdp.policies.qdp.runtime import TerminalConfig
+
+    root, _ = tiny_policy
+    spec = one_leg_env.furniture
+    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
+    obs, _ = one_leg_env.reset(seed=2)
+    leg, hole = spec.part_id(spec.targets[0]), 1
+    stab, grasp, insert, _ = task_queries(spec, [(leg, hole)])
+    expert = ExpertPolicy(spec, seed=2)
+    for q in (stab, grasp):
+        for _ in range(300):
+            if expert.done(obs, q):
+                break
+            obs, *_ = one_leg_env.step(expert.act(obs, q))
+    at_hole = {**obs, "contacts": obs["contacts"].copy()}
+    at_hole["contacts"][hole, :3] = obs["parts"][leg, :3] - [0.0, 0.0, 0.05]
+    open_action = np.concatenate([obs["robot"]["ee_pos"], [1, 0, 0, 0, -1, 0], [-1.0]])
+
+    def grip(pol, o):
+        pol.act(o, insert)
+        pol.slots[0].queue = deque([open_action.copy()])
+        return pol.act(o, insert)[9]
+
+    held = load_qdp("one_leg", dec, None)
+    assert grip(held, obs) == 1.0  # 0.15 m above the table, far from the hole: keep it
+    assert grip(held, at_hole) == -1.0
+    free = load_qdp("one_leg", dec, None, terminal=TerminalConfig(hold_until_at_hole=False))
+    assert grip(free, obs) == -1.0

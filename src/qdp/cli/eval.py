@@ -13,7 +13,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      furniture=args.furniture, randomness=args.randomness, rollouts=args.rollouts,
                      repetitions=args.repetitions, envs=args.envs, workers=args.workers, seed=args.seed,
                      breakdown=args.breakdown, checkpoint_step=args.checkpoint_step,
-                     encoder_step=args.encoder_step, action_steps=args.action_steps)
+                     encoder_step=args.encoder_step, action_steps=args.action_steps,
+                     hold_until_at_hole=False if args.release_anywhere else None)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -83,6 +84,9 @@ def register(sub) -> None:
                    help="pair the decoders' checkpoint with this encoder checkpoint (default: the same step)")
     e.add_argument("--action-steps", type=int, default=None,
                    help="QDP: actions executed per chunk (default: the decoders' n_action_steps, 8)")
+    e.add_argument("--release-anywhere", action="store_true",
+                   help="QDP: let the insert decoder open the gripper anywhere (default: it keeps the leg "
+                        "until the leg is estimated at the hole)")
     e.add_argument("--videos", type=int, default=0, help="also record this many roll-outs as MP4")
     e.add_argument("--video-dir", default=None)
     e.add_argument("--out", default=None, help="results JSON (default results/eval/<name>_<furniture>_<randomness>.json)")

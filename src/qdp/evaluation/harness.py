@@ -54,6 +54,9 @@ class EvalConfig:
     kick_speed: float = 0.15
     action_steps: int | None = None
     """QDP: actions executed per chunk before the next is sampled (default: the decoders' 8)."""
+    hold_until_at_hole: bool | None = None
+    """QDP: insert keeps the leg until it is estimated at the hole (None: the runtime's default,
+    on; False: the decoder may let go anywhere, as before that rule)."""
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -106,7 +109,7 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
 
         return make
     from qdp.perception import SyntheticCloud
-    from qdp.policies.qdp.runtime import QdpPolicy
+    from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig
     from qdp.policies.registry import load_model
 
     decs = {Skill.parse(s): load_model(_model_dir(cfg, f"decoder_{s}"), "qdp-decoder") for s in SKILLS}
@@ -118,7 +121,10 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
         if enc is not None:
             cs = SyntheticCloud(spec, n_points=enc.cfg.n_points, table=enc.cfg.table, shape_variant=shape_variant,
                                 seed=cfg.seed)
-        return QdpPolicy(spec, decs, enc, cloud_source=cs, seed=cfg.seed, n_envs=n, action_steps=cfg.action_steps)
+        terminal = TerminalConfig() if cfg.hold_until_at_hole is None else \
+            TerminalConfig(hold_until_at_hole=cfg.hold_until_at_hole)
+        return QdpPolicy(spec, decs, enc, cloud_source=cs, terminal=terminal, seed=cfg.seed, n_envs=n,
+                         action_steps=cfg.action_steps)
 
     return make
 

@@ -58,6 +58,12 @@ class TerminalConfig:
     insert_clearance: float = 0.045
     screw_height: float = 0.037
     screw_clearance: float = 0.055
+    hold_until_at_hole: bool = True
+    """Insert never opens the gripper before the estimated leg is where the insert check wants it
+    (``insert_xy`` / ``insert_height`` from the hole): the decoder, which cannot see whether
+    the thread has caught, otherwise often let go of the leg above the tabletop or beside the
+    hole, and a fallen leg is lost to the whole task. Held, the leg goes up with the hand when
+    the decoder backs off, and the decoder tries again from there."""
     timeouts: dict = field(default_factory=lambda: {Skill.STABILIZE: 300, Skill.GRASP: 150, Skill.INSERT: 150,
                                                     Skill.SCREW: 450})
 
@@ -238,7 +244,15 @@ class QdpPolicy:
             s = self.slots[e]
             out[b] = s.queue.popleft()
             s.steps += 1
+            if (self.terminal.hold_until_at_hole and Skill(s.query.skill) == Skill.INSERT and out[b, 9] <= 0
+                    and not self._at_hole(s.last)):
+                out[b, 9] = 1.0  # keep holding the leg
         return out
+
+    def _at_hole(self, est: dict) -> bool:
+        """The estimated leg is over the hole and low enough to have caught its thread."""
+        d = est["part_pos"] - est["contact_pos"]
+        return bool(np.hypot(d[0], d[1]) <= self.terminal.insert_xy and d[2] <= self.terminal.insert_height)
 
     def _diagnose(self, obs_list, queries, envs, ests) -> None:
         """Accumulate estimation errors against the simulator's true states, when the observation
@@ -302,9 +316,7 @@ class QdpPolicy:
             held = t.grasp_width[0] <= width <= t.grasp_width[1]
             return bool(held and lifted and np.hypot(*(ee[:2] - P[:2])) <= t.grasp_xy)
         if sk == Skill.INSERT:
-            d = P - C
-            return bool(np.hypot(d[0], d[1]) <= t.insert_xy and d[2] <= t.insert_height
-                        and width >= t.open_width and ee[2] - P[2] >= t.insert_clearance)
+            return bool(self._at_hole(est) and width >= t.open_width and ee[2] - P[2] >= t.insert_clearance)
         d = P - C
         return bool(d[2] <= t.screw_height and width >= t.open_width and ee[2] - P[2] >= t.screw_clearance)
 
