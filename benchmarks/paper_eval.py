@@ -42,6 +42,8 @@ def main() -> int:
     ap.add_argument("--store", default="data/one_leg_med.zarr")
     ap.add_argument("--runs", default="runs", help="where the policy folders live")
     ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--run-prefix", default=None,
+                    help="policy folders <runs>/<prefix>, <prefix>_quat, <prefix>_noquery (default qdp_<preset>)")
     ap.add_argument("--quick", action="store_true", help="1 x 20 roll-outs per row, 10 per learning-curve point")
     ap.add_argument("--rollouts", type=int, default=None)
     ap.add_argument("--repetitions", type=int, default=None)
@@ -52,13 +54,16 @@ def main() -> int:
     ap.add_argument("--envs", type=int, default=10)
     ap.add_argument("--results", default="results/eval")
     ap.add_argument("--readme", default="README.md")
+    ap.add_argument("--tag", default=None,
+                    help="results sub-folder and README marker eval-table-<tag> (default quick / full)")
     a = ap.parse_args()
     R = a.rollouts or (20 if a.quick else 50)
     S = a.repetitions or (1 if a.quick else 5)
     CR = a.curve_rollouts or (10 if a.quick else 50)
-    tag = "quick" if a.quick else "full"
+    tag = a.tag or ("quick" if a.quick else "full")
     runs = Path(a.runs)
-    main_dir, quat_dir, nq_dir = runs / f"qdp_{a.preset}", runs / f"qdp_{a.preset}_quat", runs / f"qdp_{a.preset}_noquery"
+    prefix = a.run_prefix or f"qdp_{a.preset}"
+    main_dir, quat_dir, nq_dir = runs / prefix, runs / f"{prefix}_quat", runs / f"{prefix}_noquery"
     res_dir = Path(a.results) / tag
     log: list = []
     rows = a.rows.split(",")
