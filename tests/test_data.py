@@ -194,3 +194,14 @@ def test_normalisation_stats_are_saved_beside_the_store_and_refreshed(small_stor
     assert np.allclose(st["keys"]["action"]["max"], a.max(0))
     p.write_text("{broken")
     assert load_or_compute_stats(small_store, ["action"])["store_steps"] == DemoStore(small_store).n_steps
+
+
+def test_writer_refuses_a_store_of_another_expert_version(tmp_path):
+    head = {"furniture": "one_leg", "robot": "panda", "randomness": "low", "jitter": {}}
+    DemoWriter(tmp_path / "w.zarr", {**head, "expert_version": 1}, n_parts=5, n_contacts=4, state_size=10)
+    DemoWriter(tmp_path / "w.zarr", {**head, "expert_version": 1}, n_parts=5, n_contacts=4, state_size=10)  # same: fine
+    with pytest.raises(StoreError, match="expert version 1.*current expert is version 2"):
+        DemoWriter(tmp_path / "w.zarr", {**head, "expert_version": 2}, n_parts=5, n_contacts=4, state_size=10)
+    DemoWriter(tmp_path / "old.zarr", head, n_parts=5, n_contacts=4, state_size=10)  # before versions were kept
+    with pytest.raises(StoreError, match="expert version None"):
+        DemoWriter(tmp_path / "old.zarr", {**head, "expert_version": 2}, n_parts=5, n_contacts=4, state_size=10)

@@ -104,8 +104,11 @@ def _worker(args):
 def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
     """Collect until the store at ``out`` holds ``cfg.episodes`` kept episodes.
 
-    Returns a summary: episodes kept and attempted in this run, wall time, steps per second.
+    A store begun by another version of the scripted expert is refused (its episodes would be
+    mixed with the current expert's). Returns a summary: episodes kept and attempted in this run,
+    wall time, steps per second.
     """
+    from qdp.expert.fsm import EXPERT_VERSION
     from qdp.sim.env import AssemblyEnv
 
     probe = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness, robot=cfg.robot)
@@ -114,7 +117,7 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
         "furniture": cfg.furniture, "robot": cfg.robot, "randomness": cfg.randomness,
         "jitter": asdict(cfg.jitter), "collection": {"seed": cfg.seed, "keep_failed": cfg.keep_failed},
         "parts": [p.name for p in spec.parts], "contacts": [c.name for c in spec.contacts],
-        "control_hz": probe.sim.config.control_hz,
+        "control_hz": probe.sim.config.control_hz, "expert_version": EXPERT_VERSION,
     }
     writer = DemoWriter(out, header, spec.n_parts, spec.n_contacts, probe.sim.state_size)
     probe.close()

@@ -221,6 +221,11 @@ class DemoWriter:
             if existing.attrs.get("jitter") != header.get("jitter"):
                 raise StoreError(f"{self.path} was collected with jitter {existing.attrs.get('jitter')}, "
                                  f"not {header.get('jitter')}; use another output path")
+            if "expert_version" in header and existing.attrs.get("expert_version") != header["expert_version"]:
+                raise StoreError(f"{self.path} was collected by expert version {existing.attrs.get('expert_version')} "
+                                 f"(None: before versions were recorded), the current expert is version "
+                                 f"{header['expert_version']}; adding its episodes would mix two experts: use another "
+                                 f"output path")
             for k, spec in self.steps.items():
                 if existing.step_specs.get(k) != spec:
                     raise StoreError(f"{self.path}: data/{k} is {existing.step_specs.get(k)}, expected {spec}")

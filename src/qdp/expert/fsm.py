@@ -25,6 +25,9 @@ from qdp.assembly import predicates as P
 from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.transforms import make_pose, quat_to_mat, rot_z, wrap_angle, yaw_of
 
+EXPERT_VERSION = 2
+"""Bumped when the expert's behaviour changes; recorded in every demonstration store. 2: grasp
+yaw from the fingers' swept footprint, screw until seated (1: stores before versions were kept)."""
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z down; fingers close along the tool's y axis
 PAD_BELOW_TCP = 0.050  # m, lowest point of the Panda's finger pads below the tool centre
 
