@@ -101,12 +101,14 @@ def within_assembly_tolerance(
     tol = spec.tolerance
     if np.any(np.abs(rel[:3, 3] - target[:3, 3]) > np.asarray(tol.pos)):
         return False
-    for S in _symmetric_rotations(symmetry):
-        R = rel[:3, :3] @ S
-        cos = np.sum(R * target[:3, :3], axis=0)  # column-wise dot products of unit vectors
-        if np.all(cos >= tol.cos):
-            return True
-    return False
+    return _alignment(rel[:3, :3], target[:3, :3], symmetry) >= tol.cos
+
+
+def _alignment(R: np.ndarray, target: np.ndarray, symmetry: int) -> float:
+    """Over the ``symmetry`` rotations that leave the part unchanged, the best smallest
+    column cosine between ``R`` and ``target`` (1 when aligned exactly)."""
+    return max(float(np.min(np.sum((R @ S) * target, axis=0)))  # column-wise dot products
+               for S in _symmetric_rotations(symmetry))
 
 
 def is_assembled(spec: FurnitureSpec, state: SceneState, part: int, contact: int) -> bool:
@@ -123,8 +125,7 @@ def seated_alignment(spec: FurnitureSpec, state: SceneState, part: int, contact:
     base = spec.part_id(spec.base)
     rel = relative_pose(state.part_poses[base], state.part_poses[part])
     target = spec.assembled_rel_pose(spec.parts[part].name, spec.contacts[contact].name)
-    return max(float(np.min(np.sum((rel[:3, :3] @ S) * target[:3, :3], axis=0)))
-               for S in _symmetric_rotations(spec.parts[part].symmetry))
+    return _alignment(rel[:3, :3], target[:3, :3], spec.parts[part].symmetry)
 
 
 def assembled_pairs(spec: FurnitureSpec, state: SceneState) -> dict[int, int]:
