@@ -73,6 +73,17 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_collect_states(args: argparse.Namespace) -> int:
+    from qdp.policies.qdp.onpolicy import StateCollectConfig, collect_states
+
+    cfg = StateCollectConfig(policy_dir=args.policy_dir, encoder_dir=args.encoder_dir, furniture=args.furniture,
+                             randomness=args.randomness, episodes=args.episodes, seed=args.seed, envs=args.envs,
+                             workers=args.workers, expert_prefix=not args.no_expert_prefix)
+    summary = collect_states(cfg, args.out, progress=not args.quiet)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from qdp.data.replay import replay_episode
 
@@ -121,6 +132,23 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-jitter", action="store_true")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_collect)
+
+    cs = sub.add_parser("collect-states", help="record the states a learned QDP policy visits (on-policy data for "
+                                               "qdp train encoder --extra-store; resumable)")
+    cs.add_argument("--policy-dir", required=True, help="folder of qdp train (encoder/, decoder_<skill>/)")
+    cs.add_argument("--encoder-dir", default=None, help="take encoder/ from this folder instead (a later round)")
+    cs.add_argument("--furniture", default="one_leg", choices=["square_table", "one_leg"])
+    cs.add_argument("--randomness", default="med", choices=["low", "med", "high"])
+    cs.add_argument("--episodes", type=int, default=100, help="episodes to attempt (seeds --seed, --seed+1, ...)")
+    cs.add_argument("--seed", type=int, default=30000, help="first seed (keep apart from evaluation seeds, 20000+)")
+    cs.add_argument("--envs", type=int, default=5, help="environments per worker, batched inference")
+    cs.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    cs.add_argument("--no-expert-prefix", action="store_true",
+                    help="the learned policy runs every episode from the start (default: the scripted expert "
+                         "first executes a random number of the episode's queries)")
+    cs.add_argument("--out", required=True, help="store folder (created, or resumed when it exists)")
+    cs.add_argument("--quiet", action="store_true", help="no progress bar")
+    cs.set_defaults(func=_cmd_collect_states)
 
     p_rep = sub.add_parser("replay", help="render a stored episode by restoring its simulator states")
     p_rep.add_argument("store")

@@ -24,11 +24,18 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     from qdp.policies.qdp.train import train_encoder
 
     p = get_preset(args.preset)
+    shape = {"--rotation": args.rotation, "--points": args.points, "--no-query": args.no_query or None,
+             "--frame": args.frame, "--pool": args.pool, "--refine": args.refine or None,
+             "--no-refine": args.no_refine or None}
+    if args.init and any(v is not None for v in shape.values()):
+        given = [k for k, v in shape.items() if v is not None]
+        raise ValueError(f"--init fine-tunes an existing encoder with its own configuration; drop {given}")
     cfg = override(p.encoder, rotation=args.rotation, n_points=args.points, query=False if args.no_query else None,
                    frame=args.frame, pool=args.pool,
                    refine=True if args.refine else (False if args.no_refine else None))
     res = train_encoder(args.store, Path(args.out) / "encoder", cfg, override(p.encoder_train, **_overrides(args)),
-                        resume=not args.no_resume, progress=not args.quiet)
+                        resume=not args.no_resume, progress=not args.quiet, extra_stores=args.extra_store or [],
+                        extra_fraction=args.extra_fraction, init=args.init)
     print(json.dumps(res.__dict__, indent=1))
     return 0
 
@@ -95,6 +102,12 @@ def register(sub) -> None:
     e.add_argument("--no-refine", action="store_true", help="without the local refinement stage (the paper's encoder)")
     e.add_argument("--no-query", action="store_true",
                    help="the w/o query ablation: estimate all parts jointly, read out the queried one")
+    e.add_argument("--extra-store", action="append", default=None, metavar="STORE",
+                   help="a store of on-policy states (qdp collect-states) to mix in; repeatable")
+    e.add_argument("--extra-fraction", type=float, default=0.5,
+                   help="share of training samples drawn from the extra stores (default 0.5)")
+    e.add_argument("--init", default=None, metavar="ENCODER",
+                   help="fine-tune this exported encoder (e.g. runs/qdp_sq/encoder) instead of starting afresh")
     e.set_defaults(func=_cmd_encoder)
     d = tsub.add_parser("decoder", help="a skill's diffusion action decoder (or all four)")
     common(d, rotation=True)

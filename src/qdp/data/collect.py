@@ -54,9 +54,37 @@ def _env(furniture: str, randomness: str, robot: str):
     return _ENV_CACHE["env"]
 
 
+STEP_ROW_KEYS = ("ee_pos", "ee_quat", "ee_vel", "gripper_width", "joint_pos", "joint_vel", "action", "action_delta",
+                 "sim_state", "part_poses", "contact_poses", "finger_contact", "engaged", "query", "transition")
+
+
+def empty_rows() -> dict[str, list]:
+    return {k: [] for k in STEP_ROW_KEYS}
+
+
+def append_row(rows: dict[str, list], env, o: dict, action: np.ndarray, query, first: bool) -> None:
+    """Append one step's store row (the observation ``o`` before ``action`` is applied)."""
+    from qdp.assembly.transforms import mat_from_rot6d, mat_to_quat, quat_to_mat
+
+    r = o["robot"]
+    for k in ("ee_pos", "ee_quat", "ee_vel", "gripper_width", "joint_pos", "joint_vel"):
+        rows[k].append(r[k])
+    action = np.asarray(action, dtype=np.float64)
+    rows["action"].append(action)
+    R_t = mat_from_rot6d(action[3:9])
+    dq = mat_to_quat(R_t @ quat_to_mat(r["ee_quat"]).T)  # world-frame rotation, wxyz
+    rows["action_delta"].append(np.concatenate([action[:3] - r["ee_pos"], dq[[1, 2, 3, 0]], action[9:10]]))
+    rows["sim_state"].append(env.unwrapped.get_state())
+    rows["part_poses"].append(o["parts"])
+    rows["contact_poses"].append(o["contacts"])
+    rows["finger_contact"].append(np.asarray(o["finger_contact"]).astype(bool))
+    rows["engaged"].append(o["engaged"])
+    rows["query"].append(query.as_array())
+    rows["transition"].append(bool(first))
+
+
 def record_episode(cfg: CollectConfig, seed: int) -> tuple[dict[str, np.ndarray], dict]:
     """Run the expert on one seeded episode and return (per-step arrays, episode info)."""
-    from qdp.assembly.transforms import mat_from_rot6d, mat_to_quat, quat_to_mat
     from qdp.evaluation.rollout import run_task
     from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
 
@@ -66,26 +94,10 @@ def record_episode(cfg: CollectConfig, seed: int) -> tuple[dict[str, np.ndarray]
     order = random_assembly_order(spec, np.random.default_rng(seed), parts=obs["parts"])
     policy = ExpertPolicy(spec, seed=seed)
     jitter_rng = np.random.default_rng([seed, 1])
-    rows: dict[str, list] = {k: [] for k in (
-        "ee_pos", "ee_quat", "ee_vel", "gripper_width", "joint_pos", "joint_vel", "action",
-        "action_delta", "sim_state", "part_poses", "contact_poses", "finger_contact", "engaged",
-        "query", "transition")}
+    rows = empty_rows()
 
     def on_step(o: dict, action: np.ndarray, query, first: bool) -> None:
-        r = o["robot"]
-        for k in ("ee_pos", "ee_quat", "ee_vel", "gripper_width", "joint_pos", "joint_vel"):
-            rows[k].append(r[k])
-        rows["action"].append(action)
-        R_t = mat_from_rot6d(action[3:9])
-        dq = mat_to_quat(R_t @ quat_to_mat(r["ee_quat"]).T)  # world-frame rotation, wxyz
-        rows["action_delta"].append(np.concatenate([action[:3] - r["ee_pos"], dq[[1, 2, 3, 0]], action[9:10]]))
-        rows["sim_state"].append(env.get_state())
-        rows["part_poses"].append(o["parts"])
-        rows["contact_poses"].append(o["contacts"])
-        rows["finger_contact"].append(o["finger_contact"].astype(bool))
-        rows["engaged"].append(o["engaged"])
-        rows["query"].append(query.as_array())
-        rows["transition"].append(bool(first))
+        append_row(rows, env, o, action, query, first)
         if cfg.jitter.enabled:
             env.jitter_parts(jitter_rng, cfg.jitter.pos, cfg.jitter.yaw)
 

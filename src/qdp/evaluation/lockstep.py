@@ -61,7 +61,7 @@ def failure_cause(ok: bool, unstable: bool, diag: dict | None) -> str | None:
 def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], object], seeds: list[int],
                  n_envs: int = 4, skill_timeouts: dict | None = None, progress: bool = True,
                  on_episode: Callable[[EpisodeResult], None] | None = None, setup=default_setup,
-                 before_step: Callable | None = None) -> list[EpisodeResult]:
+                 before_step: Callable | None = None, on_step: Callable | None = None) -> list[EpisodeResult]:
     """Run one episode per seed over ``n_envs`` environments; results in seed order.
 
     ``make_policy(n_envs)`` returns a policy with ``act_batch(obs_list, queries, envs)``,
@@ -69,6 +69,8 @@ def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], ob
     ``setup(env, seed) -> (obs, queries, order)`` starts an episode (default: reset + random
     order). ``before_step(slot, env, seed, query, step_in_skill)`` runs before every step (for
     perturbations, video frames); it may return a new observation (e.g. after moving a part).
+    ``on_step(slot, env, seed, query, obs, action)`` sees each observation and the action about
+    to be applied to it (for recording the states a policy visits).
     """
     from qdp.assembly.predicates import scene_state_from_obs, task_success
     from qdp.expert.policy import skill_succeeded
@@ -148,6 +150,8 @@ def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], ob
             r = runs[e]
             if before_step is not None:
                 before_step(e, r.env, r.seed, r.queries[r.k], r.steps)
+            if on_step is not None:
+                on_step(e, r.env, r.seed, r.queries[r.k], r.obs, a)
             r.obs, _, _, truncated, info = r.env.step(a)
             r.steps += 1
             if info["sim_unstable"] or truncated:

@@ -29,7 +29,10 @@ def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg
     from qdp.policies.bc.modeling import BcModel
     from qdp.policies.dp3.modeling import Dp3Model
 
+    from qdp.policies.qdp.onpolicy import check_demonstrations
+
     store = DemoStore(store_path)
+    check_demonstrations(store)
     spec = store_furniture(store)
     comp = SyntheticCloud(spec, n_points=cfg.n_points, table=cfg.table, seed=tcfg.seed)
     tr, va = _split(store, tcfg)

@@ -1,0 +1,218 @@
+"""States the learned low level visits, for training the encoder on them (DAgger-style aggregation).
+
+The encoder is trained on the scripted expert's states. In closed loop the learned decoders,
+acting on the encoder's own estimates, drive the scene to states the expert never visits (a
+tabletop pushed at another angle, the hand beside a leg rather than over it), and there the
+estimates are worst — most of QDP's failed skills are attributed to pose estimation. The encoder
+needs no expert label for such a state: its targets are the simulator's true poses. So this
+module rolls out the learned policy (encoder + decoders, as ``qdp eval`` runs it), records every
+step it takes into a demonstration store of the usual schema, and ``qdp train encoder
+--extra-store`` mixes those states into the encoder's training set (the clouds are composed from
+the recorded poses, as for the demonstrations).
+
+A failed skill ends an episode, so late skills would be visited rarely. With ``expert_prefix``
+each episode first lets the scripted expert execute the first ``k`` of its queries (``k`` drawn
+uniformly from ``0 .. len(queries) - 1`` with the episode's seed; those steps are not recorded),
+then the learned policy takes over: every skill gets its share of on-policy states.
+
+The actions in such a store are the learned policy's, not demonstrations: the decoders' training
+refuses it (``source: onpolicy`` in its attributes).
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+ONPOLICY_SOURCE = "onpolicy"
+
+
+@dataclass(frozen=True)
+class StateCollectConfig:
+    """What to roll out and how.
+
+    ``policy_dir``: a folder of ``qdp train`` (its ``encoder/`` and ``decoder_<skill>/``);
+    ``encoder_dir``: take the encoder from this folder instead (a later aggregation round).
+    ``episodes`` start at seed ``seed`` (keep them apart from evaluation seeds, 20000+).
+    ``envs`` environments per worker are stepped in lockstep (batched inference); ``chunk``
+    episodes go to a worker at a time and are stored together when it returns.
+    """
+
+    policy_dir: str = "runs/qdp_sq"
+    encoder_dir: str | None = None
+    furniture: str = "one_leg"
+    randomness: str = "med"
+    episodes: int = 100
+    seed: int = 30_000
+    envs: int = 5
+    workers: int = 2
+    chunk: int = 10
+    expert_prefix: bool = True
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.envs < 1 or self.workers < 1 or self.chunk < 1:
+            raise ValueError("episodes, envs, workers and chunk must be at least 1")
+
+    def identity(self) -> dict:
+        """What a store records of its collection; resuming needs the same."""
+        return {"kind": ONPOLICY_SOURCE, "policy_dir": self.policy_dir, "encoder_dir": self.encoder_dir,
+                "seed": self.seed, "expert_prefix": self.expert_prefix}
+
+
+def prefix_length(seed: int, n_queries: int) -> int:
+    """How many of an episode's queries the expert executes before the learned policy takes over."""
+    return int(np.random.default_rng([seed, 7]).integers(0, n_queries))
+
+
+def _setup(cfg: StateCollectConfig, prefixes: dict[int, int]):
+    from qdp.evaluation.lockstep import default_setup
+    from qdp.evaluation.rollout import run_task
+    from qdp.expert.policy import ExpertPolicy
+
+    def setup(env, seed):
+        obs, queries, order = default_setup(env, seed)
+        k = prefix_length(seed, len(queries)) if cfg.expert_prefix else 0
+        prefixes[seed] = k
+        if k:
+            expert = ExpertPolicy(env.unwrapped.furniture, seed=seed)
+            _, obs = run_task(env, expert, queries[:k], seed=seed, order=order, obs=obs)
+        return obs, queries[k:], order
+
+    return setup
+
+
+def collect_chunk(cfg: StateCollectConfig, seeds: list[int]) -> list[tuple[dict[str, np.ndarray], dict]]:
+    """Roll the learned policy out on ``seeds``; per episode ``(steps, info)`` as the store wants them."""
+    import torch
+
+    from qdp.data.collect import append_row, empty_rows
+    from qdp.evaluation.harness import EvalConfig, make_policy_factory
+    from qdp.evaluation.lockstep import run_lockstep
+    from qdp.sim.env import AssemblyEnv
+
+    torch.set_num_threads(1)
+    ecfg = EvalConfig(policy="qdp", policy_dir=cfg.policy_dir, encoder_dir=cfg.encoder_dir, furniture=cfg.furniture,
+                      randomness=cfg.randomness, rollouts=len(seeds), repetitions=1, seed=int(seeds[0]))
+    probe = AssemblyEnv(furniture=cfg.furniture)
+    spec = probe.furniture
+    probe.close()
+    make_policy = make_policy_factory(ecfg, spec)
+    rows: dict[int, dict] = {}
+    last_query: dict[int, object] = {}
+    out: list[tuple[dict, dict]] = []
+    prefixes: dict[int, int] = {}
+
+    def on_step(slot, env, seed, query, obs, action):
+        r = rows.setdefault(seed, empty_rows())
+        first = last_query.get(seed) != query
+        last_query[seed] = query
+        append_row(r, env, obs, action, query, first)
+
+    def on_episode(res):
+        r = rows.pop(res.seed, None)
+        last_query.pop(res.seed, None)
+        info = {"seed": int(res.seed), "order": res.order, "success": bool(res.success), "randomness": cfg.randomness,
+                "outcomes": [asdict(o) for o in res.outcomes], "steps": int(res.steps),
+                "sim_unstable": bool(res.sim_unstable), "expert_prefix": prefixes.pop(res.seed, 0)}
+        steps = {k: np.asarray(v) for k, v in r.items()} if r and r["action"] else None
+        out.append((steps, info))
+
+    run_lockstep(lambda: AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness), make_policy,
+                 [int(s) for s in seeds], n_envs=cfg.envs, progress=False, on_episode=on_episode,
+                 setup=_setup(cfg, prefixes), on_step=on_step)
+    return out
+
+
+def _worker(args):
+    return collect_chunk(*args)
+
+
+def collect_states(cfg: StateCollectConfig, out: str | Path, progress: bool = True) -> dict:
+    """Collect until the store at ``out`` has attempted ``cfg.episodes`` seeds (resumable:
+    seeds already attempted are skipped; a kill loses only the chunks in flight).
+
+    Episodes whose simulation went unstable, or in which the learned policy took no step, are
+    attempted but not stored. Returns a summary (episodes stored, steps, wall time, the learned
+    skills' outcomes in this run).
+    """
+    from qdp.data.store import DemoStore, DemoWriter, StoreError
+    from qdp.sim.env import AssemblyEnv
+
+    probe = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness)
+    spec = probe.furniture
+    header = {
+        "furniture": cfg.furniture, "robot": "panda", "randomness": cfg.randomness, "jitter": None,
+        "source": ONPOLICY_SOURCE, "collection": cfg.identity(),
+        "parts": [p.name for p in spec.parts], "contacts": [c.name for c in spec.contacts],
+        "control_hz": probe.sim.config.control_hz,
+    }
+    out = Path(out)
+    if (out / "zarr.json").is_file():
+        attrs = DemoStore(out).attrs
+        if attrs.get("source") != ONPOLICY_SOURCE:
+            raise StoreError(f"{out} is a store of demonstrations, not of on-policy states; use another output path")
+        if attrs.get("collection") != cfg.identity():
+            raise StoreError(f"{out} was collected with {attrs.get('collection')}, not {cfg.identity()}; "
+                             f"use another output path")
+    writer = DemoWriter(out, header, spec.n_parts, spec.n_contacts, probe.sim.state_size)
+    probe.close()
+    done = writer.attempted_seeds()
+    todo = [cfg.seed + k for k in range(cfg.episodes) if cfg.seed + k not in done]
+    chunks = [todo[i:i + cfg.chunk] for i in range(0, len(todo), cfg.chunk)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), unit="ep", desc="on-policy states")
+    t0 = time.perf_counter()
+    stats = {"stored": 0, "attempted": 0, "steps": 0, "skills": {}}
+
+    def commit(results):
+        for steps, info in results:
+            keep = steps is not None and not info["sim_unstable"]
+            writer.append(steps if keep else {}, info, keep=keep)
+            stats["attempted"] += 1
+            if keep:
+                stats["stored"] += 1
+                stats["steps"] += int(len(steps["action"]))
+            for o in info["outcomes"]:
+                s = stats["skills"].setdefault(o["skill"], [0, 0])
+                s[0] += int(o["success"])
+                s[1] += 1
+            if bar is not None:
+                bar.update(1)
+
+    if cfg.workers == 1 or len(chunks) <= 1:
+        for c in chunks:
+            commit(collect_chunk(cfg, c))
+    else:
+        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("forkserver")) as pool:
+            pending = list(chunks)
+            inflight = set()
+            while pending or inflight:
+                while pending and len(inflight) < cfg.workers:
+                    inflight.add(pool.submit(_worker, (cfg, pending.pop(0))))
+                finished, inflight = wait(inflight, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    commit(f.result())
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t0
+    return {"store": str(out), "episodes_in_store": writer.n_episodes, "stored_this_run": stats["stored"],
+            "attempted_this_run": stats["attempted"], "steps_this_run": stats["steps"],
+            "wall_time_s": round(wall, 1),
+            "learned_skills_this_run": {k: {"successes": v[0], "attempts": v[1]} for k, v in stats["skills"].items()},
+            "config": asdict(cfg)}
+
+
+def check_demonstrations(store) -> None:
+    """Refuse an on-policy store where demonstrations are needed (its actions are the learner's)."""
+    if store.attrs.get("source") == ONPOLICY_SOURCE:
+        raise ValueError(f"{store.path} holds on-policy states of a learned policy (qdp collect-states), not "
+                         f"demonstrations: its actions must not be imitated. Train decoders and baselines on a "
+                         f"store of qdp collect; use this one with qdp train encoder --extra-store")
