@@ -91,17 +91,20 @@ def test_encoder_fine_tunes_on_demonstrations_plus_on_policy_states(small_store,
 
     _, path, _ = onp_store
     res = train_encoder(small_store, tmp_path / "enc", TINY.encoder, TINY.encoder_train, progress=False,
-                        extra_stores=[path], extra_fraction=0.5, init=tiny_root / "encoder")
+                        extra_stores=[path], extra_fraction=0.5, init=tiny_root / "encoder", extra_bound=1e3)
     assert res.steps == TINY.encoder_train.steps and np.isfinite(res.final_train["loss"])
     meta = json.loads((tmp_path / "enc" / "config.json").read_text())
     assert meta["extra_stores"][0]["store"] == str(path) and meta["extra_stores"][0]["source"] == "onpolicy"
-    assert meta["init"] == str(tiny_root / "encoder")
+    assert meta["init"] == str(tiny_root / "encoder") and "steps_dropped_out_of_range" in meta["extra_stores"][0]
     before, after = load_model(tiny_root / "encoder"), load_model(tmp_path / "enc")
     for k in ("points", "ee", "target"):  # fine-tuning keeps the initial encoder's normalisers
         assert np.allclose(before.normalizers[k].scale, after.normalizers[k].scale)
     moved = [not np.allclose(a.detach().numpy(), b.detach().numpy()) for a, b in
              zip(before.state_dict().values(), after.state_dict().values()) if a.dtype.is_floating_point]
     assert any(moved)
+    with pytest.raises(ValueError, match="no step of this store"):  # two tiny demos span almost nothing
+        train_encoder(small_store, tmp_path / "enc3", TINY.encoder, TINY.encoder_train, progress=False,
+                      extra_stores=[path], init=tiny_root / "encoder", extra_bound=1e-3)
     with pytest.raises(ValueError, match="extra_fraction"):
         train_encoder(small_store, tmp_path / "enc2", TINY.encoder, TINY.encoder_train, progress=False,
                       extra_stores=[path], extra_fraction=1.0)
@@ -114,3 +117,28 @@ def test_cli_refuses_shape_flags_with_init(tmp_path, capsys):
                "--out", str(tmp_path)])
     assert rc != 0
     assert "--init fine-tunes" in capsys.readouterr().err
+
+
+def test_steps_outside_the_target_range_are_dropped(small_store):
+    import torch
+
+    from qdp.models import Normalizer
+    from qdp.perception import SyntheticCloud
+    from qdp.policies.qdp.datasets import EncoderDataset
+
+    ds = EncoderDataset(small_store, SyntheticCloud("one_leg", n_points=64), "rotinv")
+    tg = ds.targets
+    y = np.concatenate([tg["part_pos"], tg["part_rot"], tg["contact_pos"]], -1)
+    assert ds.keep_within(Normalizer.fit(y), bound=1.0 + 1e-4) == 0  # the data's own range keeps everything
+    n0 = len(ds)
+    has = tg["contact_mask"] > 0
+    lo, hi = np.percentile(y, 10, axis=0), np.percentile(y, 90, axis=0)
+    lo[-3:], hi[-3:] = np.percentile(y[has, -3:], 10, axis=0), np.percentile(y[has, -3:], 90, axis=0)
+    narrow = Normalizer(lo, hi)  # the middle 80 % of each column
+    dropped = ds.keep_within(narrow, bound=1.0)
+    assert 0 < dropped < n0 and len(ds) == n0 - dropped == len(ds.ee) == len(ds.targets["part_pos"])
+    left = np.concatenate([ds.targets["part_pos"], ds.targets["part_rot"], ds.targets["contact_pos"]], -1)
+    ln = narrow.normalize(torch.as_tensor(left, dtype=torch.float32)).numpy()
+    ln[ds.targets["contact_mask"] == 0, -3:] = 0.0
+    assert np.abs(ln).max() <= 1.0 + 1e-5
+    ds[0]  # items still compose

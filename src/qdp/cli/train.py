@@ -35,7 +35,7 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
                    refine=True if args.refine else (False if args.no_refine else None))
     res = train_encoder(args.store, Path(args.out) / "encoder", cfg, override(p.encoder_train, **_overrides(args)),
                         resume=not args.no_resume, progress=not args.quiet, extra_stores=args.extra_store or [],
-                        extra_fraction=args.extra_fraction, init=args.init)
+                        extra_fraction=args.extra_fraction, init=args.init, extra_bound=args.extra_bound)
     print(json.dumps(res.__dict__, indent=1))
     return 0
 
@@ -106,6 +106,8 @@ def register(sub) -> None:
                    help="a store of on-policy states (qdp collect-states) to mix in; repeatable")
     e.add_argument("--extra-fraction", type=float, default=0.5,
                    help="share of training samples drawn from the extra stores (default 0.5)")
+    e.add_argument("--extra-bound", type=float, default=1.5,
+                   help="drop extra-store steps whose normalised targets leave [-B, B] (default 1.5)")
     e.add_argument("--init", default=None, metavar="ENCODER",
                    help="fine-tune this exported encoder (e.g. runs/qdp_sq/encoder) instead of starting afresh")
     e.set_defaults(func=_cmd_encoder)

@@ -85,6 +85,31 @@ class EncoderDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def keep_within(self, target: Normalizer, bound: float = 1.5, frame: str = "world") -> int:
+        """Drop the steps whose queried targets, normalised by ``target`` (in ``frame``), leave
+        ``[-bound, bound]`` anywhere (the contact only where the query has one). Used on on-policy
+        states: a tabletop lifted off the table or a leg lying down lies far outside the range of
+        the demonstrations — where the decoders have no data either — and a squared loss of such
+        outliers would swamp everything else. Returns the number of steps dropped."""
+        o = self.ee[:, :3] if frame == "ee" else np.zeros_like(self.ee[:, :3])
+        tg = self.targets
+        y = np.concatenate([tg["part_pos"] - o, tg["part_rot"], tg["contact_pos"] - o], -1)
+        yn = target.normalize(torch.as_tensor(y, dtype=torch.float32)).numpy()
+        yn[tg["contact_mask"] == 0, -3:] = 0.0
+        keep = np.abs(yn).max(-1) <= bound
+        n = int((~keep).sum())
+        if keep.all():
+            return 0
+        if not keep.any():
+            raise ValueError(f"no step of this store lies within {bound} of the normalised target range")
+        self.index, self.query, self.part_poses = self.index[keep], self.query[keep], self.part_poses[keep]
+        self.ee_raw = tuple(a[keep] for a in self.ee_raw)
+        self.ee = self.ee[keep]
+        self.targets = {k: v[keep] for k, v in tg.items()}
+        self.all_part_pos, self.all_part_rot = self.all_part_pos[keep], self.all_part_rot[keep]
+        self.all_contact_pos = self.all_contact_pos[keep]
+        return n
+
     def cloud(self, i: int, rng: np.random.Generator) -> np.ndarray:
         ee_pos, ee_quat, width = self.ee_raw
         pc = self.composer.compose(self.part_poses[i], ee_pos[i], ee_quat[i], max(float(width[i, 0]), 0.0), rng=rng)

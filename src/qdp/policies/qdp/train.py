@@ -61,12 +61,15 @@ def _same_parts(base: DemoStore, other: DemoStore) -> None:
 
 def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, tcfg: TrainConfig, *,
                   resume: bool = True, progress: bool = True, extra_stores: list[str | Path] = (),
-                  extra_fraction: float = 0.5, init: str | Path | None = None) -> TrainResult:
+                  extra_fraction: float = 0.5, init: str | Path | None = None,
+                  extra_bound: float = 1.5) -> TrainResult:
     """Train the encoder on ``store_path``'s demonstrations (synthetic clouds of the stored poses).
 
     ``extra_stores``: stores of on-policy states (:mod:`qdp.policies.qdp.onpolicy`) mixed in so
     that a fraction ``extra_fraction`` of the training samples comes from them (their own
-    episodes split for validation likewise; validation reports both sets together).
+    episodes split for validation likewise; validation reports both sets together). Their steps
+    whose normalised targets leave ``[-extra_bound, extra_bound]`` are dropped
+    (:meth:`EncoderDataset.keep_within`; the count is recorded in the run's ``config.json``).
     ``init``: an exported encoder (``<run>/encoder`` or its ``model/``) to fine-tune; its
     configuration and normalisers are kept and ``cfg`` is ignored.
     """
@@ -102,12 +105,16 @@ def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, t
             ex = DemoStore(p)
             _same_parts(store, ex)
             etr, eva = _split(ex, tcfg)
-            ex_train.append(EncoderDataset(ex, comp, cfg.rotation, etr, cfg.screw_cap, augment=aug,
-                                           seed=tcfg.seed + 10 + k))
+            parts = [EncoderDataset(ex, comp, cfg.rotation, etr, cfg.screw_cap, augment=aug, seed=tcfg.seed + 10 + k)]
             if eva.any():
-                ex_val.append(EncoderDataset(ex, comp, cfg.rotation, eva, cfg.screw_cap, seed=tcfg.seed + 20 + k))
+                parts.append(EncoderDataset(ex, comp, cfg.rotation, eva, cfg.screw_cap, seed=tcfg.seed + 20 + k))
+            kept = [len(d) for d in parts]
+            dropped = [d.keep_within(normalizers["target"], extra_bound, cfg.frame) for d in parts]
+            ex_train.append(parts[0])
+            ex_val += parts[1:]
             extras_meta.append({"store": str(p), "episodes": ex.n_episodes, "source": ex.attrs.get("source"),
-                                "collection": ex.attrs.get("collection")})
+                                "collection": ex.attrs.get("collection"), "steps": sum(kept),
+                                "steps_dropped_out_of_range": sum(dropped)})
         extra = ConcatDataset(ex_train)
         n_extra = max(len(extra), round(len(train_ds) * extra_fraction / (1.0 - extra_fraction)))
         train_ds = ConcatDataset([train_ds, Repeated(extra, n_extra)])
