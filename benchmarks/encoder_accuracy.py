@@ -3,13 +3,18 @@ queried part's position error (mm) and rotation error (degrees) and the contact 
 error (mm), on synthetic clouds (what it was trained on) and on clouds rendered from the
 simulator's four depth cameras through the real-rig pipeline (the sim-to-real measure).
 
-Held-out episodes are the validation split of the encoder's own training run. Rotation error in
+Held-out episodes are the validation split of the encoder's own training run, or with
+``--all-episodes`` every episode of a store it never trained on — e.g. on-policy states recorded
+by ``qdp collect-states`` with seeds of their own, the states the closed loop really meets.
+Rotation error in
 the rotation-invariant form: for a leg, the angle between the estimated and the true leg axis;
 for the tabletop, the in-plane heading error modulo its quarter-turn symmetry. In the quaternion
 form: the geodesic angle between the rotations.
 
     python benchmarks/encoder_accuracy.py --policy runs/qdp_cpu --store data/one_leg_med.zarr \
         --out results/encoder_accuracy_one_leg_med.json
+    python benchmarks/encoder_accuracy.py --policy runs/qdp_sq --store data/onpolicy_sq_test.zarr \
+        --all-episodes --rendered-samples 0 --out results/onpolicy/encoder_accuracy_base.json
 """
 
 from __future__ import annotations
@@ -66,6 +71,12 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=200, help="synthetic-cloud samples per skill")
     ap.add_argument("--rendered-samples", type=int, default=25, help="rendered-cloud samples per skill")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--all-episodes", action="store_true",
+                    help="sample every episode of --store (a store the encoder never trained on, e.g. on-policy "
+                         "states of qdp collect-states with other seeds), not the run's validation split")
+    ap.add_argument("--within", type=float, default=None, metavar="B",
+                    help="only steps whose normalised targets lie within [-B, B] of the encoder's range (on-policy "
+                         "states: leave out a lifted tabletop or a fallen leg, far outside the demonstrations)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     torch.set_num_threads(1)
@@ -85,21 +96,35 @@ def main() -> int:
     mode = enc.cfg.rotation
     store = DemoStore(a.store)
     spec = store_furniture(store)
-    held = split_episodes(store.n_episodes, tcfg["val_ratio"], tcfg["seed"])
+    held = np.ones(store.n_episodes, bool) if a.all_episodes else \
+        split_episodes(store.n_episodes, tcfg["val_ratio"], tcfg["seed"])
     q = store.step_array("query").astype(np.int64)
     arr = {k: store.step_array(k) for k in ("part_poses", "contact_poses", "ee_pos", "ee_quat", "gripper_width",
                                             "sim_state")}
+    inside = np.ones(len(q), bool)
+    if a.within is not None:
+        tg_all = queried_targets(spec, q, arr["part_poses"], arr["contact_poses"], mode)
+        o = arr["ee_pos"] if enc.cfg.frame == "ee" else np.zeros_like(arr["ee_pos"])
+        y = np.concatenate([tg_all["part_pos"] - o, tg_all["part_rot"], tg_all["contact_pos"] - o], -1)
+        yn = enc.normalizers["target"].normalize(torch.as_tensor(y, dtype=torch.float32)).numpy()
+        yn[tg_all["contact_mask"] == 0, -3:] = 0.0
+        inside = np.abs(yn).max(-1) <= a.within
     rng = np.random.default_rng(a.seed)
     synth = SyntheticCloud(spec, n_points=enc.cfg.n_points, table=enc.cfg.table, seed=a.seed + 1)
     env = AssemblyEnv(furniture=spec.name)
     env.reset(seed=0)
     rend = RenderedCloud(env, n_points=enc.cfg.n_points, remove_plane=not enc.cfg.table)
     out = {"command": "python benchmarks/encoder_accuracy.py " + " ".join(sys.argv[1:]), "store": a.store,
-           "held_out_episodes": int(held.sum()), "rotation": mode, "n_points": enc.cfg.n_points, "per_skill": {}}
+           "held_out_episodes": int(held.sum()), "all_episodes": bool(a.all_episodes), "within": a.within,
+           "steps_within": int(inside.sum()), "steps": int(len(inside)), "rotation": mode, "n_points": enc.cfg.n_points, "per_skill": {}}
     t0 = time.perf_counter()
     for sk_id, sk in enumerate(SKILLS):
         segs = segments(store.episode_ends, q[:, 0], sk_id, None, held)
+        if len(segs) == 0:
+            out["per_skill"][sk] = {}
+            continue
         steps = np.concatenate([np.arange(s, e) for s, e in segs])
+        steps = steps[inside[steps]]
         row = {}
         for source, n in (("synthetic", a.samples), ("rendered", a.rendered_samples)):
             pick = rng.choice(steps, size=min(n, len(steps)), replace=False)

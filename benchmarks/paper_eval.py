@@ -49,6 +49,9 @@ def main() -> int:
     ap.add_argument("--repetitions", type=int, default=None)
     ap.add_argument("--curve-rollouts", type=int, default=None)
     ap.add_argument("--rows", default="bc,dp3,qdp,qdp-noquery,qdp-quat,qdp-a,qdp-shape,qdp-order,qdp-tabletop")
+    ap.add_argument("--onpolicy-encoder", default=None, metavar="DIR",
+                    help="add the row 'qdp-onpolicy': QDP's decoders with the encoder in DIR/encoder, fine-tuned "
+                         "on on-policy states (qdp collect-states; train encoder --extra-store)")
     ap.add_argument("--no-curves", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--envs", type=int, default=10)
@@ -67,6 +70,10 @@ def main() -> int:
     res_dir = Path(a.results) / tag
     log: list = []
     rows = a.rows.split(",")
+    if a.onpolicy_encoder and "qdp-onpolicy" not in rows:
+        rows.insert(rows.index("qdp") + 1 if "qdp" in rows else len(rows), "qdp-onpolicy")
+    if "qdp-onpolicy" in rows and not a.onpolicy_encoder:
+        ap.error("the row qdp-onpolicy needs --onpolicy-encoder")
     t0 = time.perf_counter()
 
     # ---------------------------------------------------------------- training
@@ -98,6 +105,8 @@ def main() -> int:
         "qdp-quat": ["--policy", "qdp", "--policy-dir", str(quat_dir), "--name", "qdp-quat",
                      "--label", "QDP w/o rot-inv"],
         "qdp-a": ["--policy", "qdp-a", "--policy-dir", str(main_dir)],
+        "qdp-onpolicy": ["--policy", "qdp", "--policy-dir", str(main_dir), "--encoder-dir", str(a.onpolicy_encoder),
+                         "--name", "qdp-onpolicy", "--label", "QDP + on-policy encoder (ours)"],
         "qdp-shape": ["--policy", "qdp", "--policy-dir", str(main_dir), "--breakdown", "shape"],
         "qdp-order": ["--policy", "qdp", "--policy-dir", str(main_dir), "--breakdown", "order"],
         "qdp-tabletop": ["--policy", "qdp", "--policy-dir", str(main_dir), "--breakdown", "tabletop"],

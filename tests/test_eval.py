@@ -56,6 +56,17 @@ def test_another_configuration_in_the_same_folder_is_refused(expert_eval):
         evaluate(_cfg(randomness="med"), out, progress=False)
 
 
+def test_renaming_a_row_resumes_its_episodes(expert_eval, tmp_path):
+    import shutil
+
+    src, full = expert_eval
+    out = tmp_path / "expert.json"
+    shutil.copytree(src.with_name("expert.episodes"), tmp_path / "expert.episodes")
+    res = evaluate(_cfg(name="expert-renamed", label="Expert (renamed)"), out, progress=False)
+    assert res["label"] == "Expert (renamed)" and res["per_skill"] == full["per_skill"]
+    assert len(read_episodes(tmp_path / "expert.episodes")) == len(read_episodes(src.with_name("expert.episodes")))
+
+
 def test_bad_configurations_are_refused():
     with pytest.raises(ValueError, match="unknown policy"):
         EvalConfig(policy="gpt")

@@ -317,9 +317,11 @@ def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     cfg_file = folder / "config.json"
     mine = {k: v for k, v in asdict(cfg).items() if k not in ("envs", "workers")}
     if cfg_file.is_file():
-        theirs = json.loads(cfg_file.read_text())
+        # the row's name and label only present it: renaming a row resumes its episodes
+        theirs = {k: v for k, v in json.loads(cfg_file.read_text()).items() if k not in ("name", "label")}
         # a field added since (left at its default, None) does not make an older folder foreign
-        mine_cmp = {k: v for k, v in json.loads(json.dumps(mine)).items() if not (v is None and k not in theirs)}
+        mine_cmp = {k: v for k, v in json.loads(json.dumps(mine)).items()
+                    if not (v is None and k not in theirs) and k not in ("name", "label")}
         if theirs != mine_cmp:
             raise ValueError(f"{folder} holds episodes of another evaluation configuration; "
                              f"use another --out or delete that folder")
