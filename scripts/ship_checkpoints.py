@@ -34,11 +34,17 @@ def main() -> int:
     ap.add_argument("--store", default="data/square_table_med.zarr")
     ap.add_argument("--collect", default="qdp collect --furniture square_table --episodes 300 --randomness med "
                                          "--seed 0 --workers 2 --out data/square_table_med.zarr")
+    ap.add_argument("--encoder", default=None, metavar="DIR",
+                    help="ship DIR/encoder instead of the policy's (e.g. one fine-tuned on on-policy states)")
+    ap.add_argument("--encoder-command", default=None,
+                    help="the commands that made --encoder (recorded in the manifest)")
     a = ap.parse_args()
+    if a.encoder and not a.encoder_command:
+        ap.error("--encoder needs --encoder-command: the manifest must say how that encoder was made")
     out = Path("checkpoints") / a.name
     manifest = {"collect": a.collect, "models": {}}
     for name, cmd in MODELS.items():
-        src = Path(a.policy) / name / "model"
+        src = Path(a.encoder if name == "encoder" and a.encoder else a.policy) / name / "model"
         if not (src / "meta.json").is_file():
             print(f"{src} is missing: train it first ({cmd.format(store=a.store, policy=a.policy)})", file=sys.stderr)
             return 2
@@ -53,7 +59,8 @@ def main() -> int:
         save_file({k: v.half() if v.is_floating_point() else v for k, v in t.items()}, str(dst / "model.safetensors"))
         w = (dst / "model.safetensors").read_bytes()
         meta = json.loads((dst / "meta.json").read_text())
-        manifest["models"][name] = {"command": cmd.format(store=a.store, policy=a.policy), "step": meta.get("step"),
+        command = a.encoder_command if name == "encoder" and a.encoder else cmd.format(store=a.store, policy=a.policy)
+        manifest["models"][name] = {"command": command, "step": meta.get("step"),
                                     "dtype": "float16",
                                     "bytes": len(w), "sha256": hashlib.sha256(w).hexdigest()}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
