@@ -103,12 +103,10 @@ def main() -> int:
                                             "sim_state")}
     inside = np.ones(len(q), bool)
     if a.within is not None:
+        from qdp.policies.qdp.datasets import within_range
+
         tg_all = queried_targets(spec, q, arr["part_poses"], arr["contact_poses"], mode)
-        o = arr["ee_pos"] if enc.cfg.frame == "ee" else np.zeros_like(arr["ee_pos"])
-        y = np.concatenate([tg_all["part_pos"] - o, tg_all["part_rot"], tg_all["contact_pos"] - o], -1)
-        yn = enc.normalizers["target"].normalize(torch.as_tensor(y, dtype=torch.float32)).numpy()
-        yn[tg_all["contact_mask"] == 0, -3:] = 0.0
-        inside = np.abs(yn).max(-1) <= a.within
+        inside = within_range(tg_all, arr["ee_pos"], enc.normalizers["target"], a.within, enc.cfg.frame)
     rng = np.random.default_rng(a.seed)
     synth = SyntheticCloud(spec, n_points=enc.cfg.n_points, table=enc.cfg.table, seed=a.seed + 1)
     env = AssemblyEnv(furniture=spec.name)

@@ -41,6 +41,22 @@ def store_furniture(store: DemoStore) -> FurnitureSpec:
     return get_furniture(name)
 
 
+def target_matrix(targets: dict[str, np.ndarray], ee_pos: np.ndarray, frame: str = "world") -> np.ndarray:
+    """``[P_i, R_i, P_j]`` per step ``(N, 3 + rot_dim + 3)``, positions relative to ``ee_pos (N, 3)``
+    in the ``ee`` frame (what the encoder's target normaliser sees)."""
+    o = ee_pos if frame == "ee" else np.zeros_like(ee_pos)
+    return np.concatenate([targets["part_pos"] - o, targets["part_rot"], targets["contact_pos"] - o], -1)
+
+
+def within_range(targets: dict[str, np.ndarray], ee_pos: np.ndarray, target: Normalizer, bound: float,
+                 frame: str = "world") -> np.ndarray:
+    """``(N,)`` bool: the step's targets normalised by ``target`` lie in ``[-bound, bound]``
+    (the contact only where the query has one)."""
+    y = target.normalize(torch.as_tensor(target_matrix(targets, ee_pos, frame), dtype=torch.float32)).numpy()
+    y[targets["contact_mask"] == 0, -3:] = 0.0
+    return np.abs(y).max(-1) <= bound
+
+
 class EncoderDataset(Dataset):
     """Items: ``points (N, 3)``, ``ee (10,)``, ``query (3,)`` int64, ``part_pos (3,)``,
     ``part_rot (rot_dim,)``, ``contact_pos (3,)``, ``contact_mask ()`` — float32, metres.
@@ -91,12 +107,8 @@ class EncoderDataset(Dataset):
         states: a tabletop lifted off the table or a leg lying down lies far outside the range of
         the demonstrations — where the decoders have no data either — and a squared loss of such
         outliers would swamp everything else. Returns the number of steps dropped."""
-        o = self.ee[:, :3] if frame == "ee" else np.zeros_like(self.ee[:, :3])
         tg = self.targets
-        y = np.concatenate([tg["part_pos"] - o, tg["part_rot"], tg["contact_pos"] - o], -1)
-        yn = target.normalize(torch.as_tensor(y, dtype=torch.float32)).numpy()
-        yn[tg["contact_mask"] == 0, -3:] = 0.0
-        keep = np.abs(yn).max(-1) <= bound
+        keep = within_range(tg, self.ee[:, :3], target, bound, frame)
         n = int((~keep).sum())
         if keep.all():
             return 0
@@ -143,7 +155,7 @@ class EncoderDataset(Dataset):
         idx = rng.choice(len(self), size=min(n_clouds, len(self)), replace=False)
         o = self.ee[:, :3] if frame == "ee" else np.zeros_like(self.ee[:, :3])
         pts = np.concatenate([self.cloud(int(i), rng) - o[int(i)] for i in idx])
-        tgt = np.concatenate([self.targets["part_pos"] - o, self.targets["part_rot"], self.targets["contact_pos"] - o], -1)
+        tgt = target_matrix(self.targets, self.ee[:, :3], frame)
         # contacts of queries without one are zeros: fit their range on queries that have one
         has = self.targets["contact_mask"] > 0
         if has.any():

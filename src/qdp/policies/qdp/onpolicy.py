@@ -92,16 +92,14 @@ def collect_chunk(cfg: StateCollectConfig, seeds: list[int]) -> list[tuple[dict[
 
     from qdp.data.collect import append_row, empty_rows
     from qdp.evaluation.harness import EvalConfig, make_policy_factory
+    from qdp.assembly.furniture import get_furniture
     from qdp.evaluation.lockstep import run_lockstep
     from qdp.sim.env import AssemblyEnv
 
     torch.set_num_threads(1)
     ecfg = EvalConfig(policy="qdp", policy_dir=cfg.policy_dir, encoder_dir=cfg.encoder_dir, furniture=cfg.furniture,
                       randomness=cfg.randomness, rollouts=len(seeds), repetitions=1, seed=int(seeds[0]))
-    probe = AssemblyEnv(furniture=cfg.furniture)
-    spec = probe.furniture
-    probe.close()
-    make_policy = make_policy_factory(ecfg, spec)
+    make_policy = make_policy_factory(ecfg, get_furniture(cfg.furniture))
     rows: dict[int, dict] = {}
     last_query: dict[int, object] = {}
     out: list[tuple[dict, dict]] = []
