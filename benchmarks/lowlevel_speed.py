@@ -51,7 +51,7 @@ def build(preset: str):
     return p, spec, enc, dec
 
 
-def inference(preset: str, batches: list[int], reps: int) -> dict:
+def inference(preset: str, batches: list[int], reps: int, steps_list: list[int] = ()) -> dict:
     from qdp.perception.synthetic import SyntheticCloud
 
     p, spec, enc, dec = build(preset)
@@ -72,10 +72,16 @@ def inference(preset: str, batches: list[int], reps: int) -> dict:
         with torch.inference_mode():
             t_enc = _median_ms(lambda: enc.estimate(pts, ee, q), reps)
             t_dec = _median_ms(lambda: dec.sample(cond), reps)
+            by_steps = {k: _median_ms(lambda: dec.sample(cond, steps=k), reps) for k in steps_list}
         total = t_cloud + t_enc + t_dec
-        out["batches"][str(B)] = {"cloud_ms": round(t_cloud, 2), "encoder_ms": round(t_enc, 2),
-                                  "decoder_ms": round(t_dec, 2), "chunk_ms": round(total, 2),
-                                  "chunk_ms_per_env": round(total / B, 2)}
+        row = {"cloud_ms": round(t_cloud, 2), "encoder_ms": round(t_enc, 2),
+               "decoder_ms": round(t_dec, 2), "chunk_ms": round(total, 2),
+               "chunk_ms_per_env": round(total / B, 2)}
+        if by_steps:
+            row["by_inference_steps"] = {
+                str(k): {"decoder_ms": round(ms, 2), "chunk_ms": round(t_cloud + t_enc + ms, 2),
+                         "chunk_ms_per_env": round((t_cloud + t_enc + ms) / B, 2)} for k, ms in by_steps.items()}
+        out["batches"][str(B)] = row
     return out
 
 
@@ -113,6 +119,8 @@ def main() -> int:
     ap.add_argument("--presets", default="cpu,paper")
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--batches", default="1,5,10")
+    ap.add_argument("--inference-steps", default="",
+                    help="also time the decoder at these DDIM step counts (e.g. 4,6), as qdp eval --inference-steps")
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--train-reps", type=int, default=5)
     ap.add_argument("--paper-max-batch", type=int, default=64,
@@ -126,7 +134,8 @@ def main() -> int:
             torch.set_num_threads(th)
             key = f"{preset}/threads={th}"
             res["results"][key] = {
-                "inference": inference(preset, [int(b) for b in a.batches.split(",")], a.reps),
+                "inference": inference(preset, [int(b) for b in a.batches.split(",")], a.reps,
+                                       [int(k) for k in a.inference_steps.split(",") if k]),
                 "training": training(preset, a.train_reps, a.paper_max_batch if preset == "paper" else None),
             }
             print(key, res["results"][key])

@@ -43,6 +43,27 @@ def test_unet_keeps_the_chunk_shape_and_uses_the_condition():
         net(x, 0, torch.randn(3, 5))
 
 
+def test_precomputed_films_give_the_per_block_output_and_sampling_uses_them():
+    from qdp.models.diffusion import ddim_sample, ddim_sample_unet, make_schedulers
+
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(10, 12, 16, (16, 32, 64), n_groups=4).eval()
+    x, c, ts = torch.randn(3, 16, 10), torch.randn(3, 12), torch.tensor([90, 41, 3])
+    with torch.no_grad():
+        films = net.films(ts, c)
+        assert films.shape[:2] == (3, 3)
+        for k, t in enumerate(ts):
+            assert torch.allclose(net(x, t, c), net(x, films=films[k]), atol=1e-5)
+        _, ddim = make_schedulers()
+        a = ddim_sample_unet(net, c, (3, 16, 10), ddim, 4, c, torch.Generator().manual_seed(1))
+        b = ddim_sample(lambda y, t: net(y, t, c), (3, 16, 10), ddim, 4, c, torch.Generator().manual_seed(1))
+        assert torch.allclose(a, b, atol=1e-5)
+    with pytest.raises(ValueError, match="films must be"):
+        net(x, films=films[0][:, :5])
+    with pytest.raises(ValueError, match="timestep or precomputed films"):
+        net(x)
+
+
 def test_normalizer_round_trip_and_constant_features():
     x = np.array([[0.0, 5.0, 1.0], [2.0, 5.0, 3.0]])
     n = Normalizer.fit(x)
@@ -213,6 +234,8 @@ def test_bad_queries_and_observations_are_refused(tiny_policy, one_leg_env):
         pol.act({**obs, "parts": obs["parts"][:1]}, Query(Skill.GRASP, 1, NO_CONTACT))
     with pytest.raises(ValueError, match="lacks"):
         pol.act({"robot": obs["robot"]}, Query(Skill.GRASP, 1, NO_CONTACT))
+    with pytest.raises(ValueError, match="inference_steps must be between 1 and"):
+        load_qdp("one_leg", dec, root / "encoder", inference_steps=0)
     only_grasp = load_qdp("one_leg", {"grasp": dec["grasp"]}, root / "encoder")
     with pytest.raises(ValueError, match="no decoder for skill insert"):
         only_grasp.act(obs, Query(Skill.INSERT, 1, 0))

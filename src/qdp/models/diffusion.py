@@ -27,3 +27,15 @@ def ddim_sample(denoise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], s
     for t in scheduler.timesteps:
         x = scheduler.step(denoise(x, t.to(like.device)), t, x, generator=generator).prev_sample
     return x
+
+
+@torch.no_grad()
+def ddim_sample_unet(net, global_cond: torch.Tensor | None, shape: tuple[int, ...], scheduler, steps: int,
+                     like: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """:func:`ddim_sample` for a :class:`~qdp.models.ConditionalUnet1D`: the FiLM parameters of
+    every denoising step are computed in one product before the loop (``net.films``), since the
+    condition does not change between steps."""
+    scheduler.set_timesteps(steps)
+    films = net.films(scheduler.timesteps, global_cond, batch=shape[0])
+    by_step = {int(t): f for t, f in zip(scheduler.timesteps, films)}
+    return ddim_sample(lambda x, t: net(x, films=by_step[int(t)]), shape, scheduler, steps, like, generator)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -57,10 +58,11 @@ class ConditionalResidualBlock1D(nn.Module):
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, c_out * (2 if predict_scale else 1)))
         self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """``x (B, C_in, T)``, ``cond (B, cond_dim)`` -> ``(B, C_out, T)``."""
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None, film: torch.Tensor | None = None) -> torch.Tensor:
+        """``x (B, C_in, T)``, ``cond (B, cond_dim)`` -> ``(B, C_out, T)``; or, instead of ``cond``,
+        this block's precomputed ``film = cond_encoder(cond)`` ``(B, film_dim)``."""
         out = self.blocks[0](x)
-        film = self.cond_encoder(cond).unsqueeze(-1)
+        film = (self.cond_encoder(cond) if film is None else film).unsqueeze(-1)
         if self.predict_scale:
             scale, bias = film[:, : self.c_out], film[:, self.c_out:]
             out = scale * out + bias
@@ -117,32 +119,81 @@ class ConditionalUnet1D(nn.Module):
             ]))
         self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
                                    nn.Conv1d(down_dims[0], action_dim, 1))
+        # residual blocks in the order forward() runs them (plain list: no second registration)
+        self._res_order = [m for lvl in self.down for m in lvl[:2]] + list(self.mid) + \
+            [m for lvl in self.up for m in lvl[:2]]
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None = None):
+    def films(self, timesteps: torch.Tensor, global_cond: torch.Tensor | None, batch: int | None = None) -> torch.Tensor:
+        """Every residual block's FiLM parameters for every step at once: ``timesteps (S,)`` and
+        ``global_cond (B, global_cond_dim)`` -> ``(S, B, F)``, F the blocks' FiLM sizes summed.
+
+        The blocks' condition encoders all read the same ``mish(cond)``, so one matrix product
+        with their stacked weights replaces one small product per block and per denoising step;
+        pass ``films[k]`` to :meth:`forward` for step ``timesteps[k]``. Same values as the
+        per-block path up to float rounding.
+        """
+        if global_cond is not None:
+            batch = global_cond.shape[0]
+        if batch is None:
+            raise ValueError("films() needs global_cond or batch")
+        t = torch.as_tensor(timesteps).reshape(-1).to(self.final[1].weight.device)
+        emb = self.step_encoder(t)  # (S, dsed)
+        S = emb.shape[0]
+        cond = emb[:, None].expand(S, batch, emb.shape[-1])
+        if self.global_cond_dim:
+            self._check_cond(global_cond, batch)
+            cond = torch.cat([cond, global_cond[None].expand(S, batch, global_cond.shape[-1])], dim=-1)
+        lin = [m.cond_encoder[1] for m in self._res_order]
+        w = torch.cat([m.weight for m in lin])
+        b = torch.cat([m.bias for m in lin])
+        return F.linear(F.mish(cond), w, b)
+
+    def _check_cond(self, global_cond, B: int) -> None:
+        if global_cond is None or global_cond.shape != (B, self.global_cond_dim):
+            got = None if global_cond is None else tuple(global_cond.shape)
+            raise ValueError(f"global_cond must be ({B}, {self.global_cond_dim}), got {got}")
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int | None = None,
+                global_cond: torch.Tensor | None = None, films: torch.Tensor | None = None):
+        """Predicted noise ``(B, T, A)``; give ``timestep`` (and ``global_cond``), or one step's
+        precomputed ``films (B, F)`` from :meth:`films`."""
         if sample.dim() != 3:
             raise ValueError(f"sample must be (B, T, A), got shape {tuple(sample.shape)}")
         B, T, _ = sample.shape
         if T % (2 ** (self.levels - 1)):
             raise ValueError(f"horizon {T} must be divisible by {2 ** (self.levels - 1)} for {self.levels} levels")
-        t = torch.as_tensor(timestep, device=sample.device)
-        if t.dim() == 0:
-            t = t.expand(B)
-        cond = self.step_encoder(t)
-        if self.global_cond_dim:
-            if global_cond is None or global_cond.shape != (B, self.global_cond_dim):
-                got = None if global_cond is None else tuple(global_cond.shape)
-                raise ValueError(f"global_cond must be ({B}, {self.global_cond_dim}), got {got}")
-            cond = torch.cat([cond, global_cond], dim=-1)
+        cond, pieces = None, [None] * len(self._res_order)
+        if films is None:
+            if timestep is None:
+                raise ValueError("forward() needs a timestep or precomputed films")
+            t = torch.as_tensor(timestep, device=sample.device)
+            if t.dim() == 0:
+                t = t.expand(B)
+            cond = self.step_encoder(t)
+            if self.global_cond_dim:
+                self._check_cond(global_cond, B)
+                cond = torch.cat([cond, global_cond], dim=-1)
+        else:
+            sizes = [m.cond_encoder[1].out_features for m in self._res_order]
+            if films.shape != (B, sum(sizes)):
+                raise ValueError(f"films must be ({B}, {sum(sizes)}), got {tuple(films.shape)}")
+            pieces = list(films.split(sizes, dim=-1))
+        blocks = iter(zip(self._res_order, pieces))
+
+        def res(x):
+            m, film = next(blocks)
+            return m(x, cond, film)
+
         x = sample.transpose(1, 2)  # (B, A, T)
         skips = []
-        for r1, r2, down in self.down:
-            x = r2(r1(x, cond), cond)
+        for _, _, down in self.down:
+            x = res(res(x))
             skips.append(x)
             x = down(x)
-        for m in self.mid:
-            x = m(x, cond)
-        for r1, r2, up in self.up:
+        for _ in self.mid:
+            x = res(x)
+        for _, _, up in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = r2(r1(x, cond), cond)
+            x = res(res(x))
             x = up(x)
         return self.final(x).transpose(1, 2)

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import ConditionalUnet1D, Normalizer, PointNet
-from qdp.models.diffusion import ddim_sample, make_schedulers
+from qdp.models.diffusion import ddim_sample_unet, make_schedulers
 from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel
 from qdp.policies.qdp.config import TrainConfig
 from qdp.policies.qdp.states import EE_DIM
@@ -81,6 +81,6 @@ class Dp3Model(CloudChunkModel):
     @torch.no_grad()
     def predict(self, points: torch.Tensor, agent: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         cond = self._cond(points, agent)
-        x = ddim_sample(lambda x, t: self.net["unet"](x, t, cond), (points.shape[0], self.cfg.horizon, ACTION_DIM),
-                        self.sample_scheduler, self.cfg.inference_steps, cond, generator)
+        x = ddim_sample_unet(self.net["unet"], cond, (points.shape[0], self.cfg.horizon, ACTION_DIM),
+                             self.sample_scheduler, self.cfg.inference_steps, cond, generator)
         return self.normalizers["action"].unnormalize(x)

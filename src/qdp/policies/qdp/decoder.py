@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import ConditionalUnet1D, Normalizer
-from qdp.models.diffusion import ddim_sample, make_schedulers
+from qdp.models.diffusion import ddim_sample_unet, make_schedulers
 from qdp.policies.qdp.config import DecoderConfig, from_dict
 from qdp.policies.qdp.states import EE_DIM, rot_dim
 
@@ -116,8 +116,8 @@ class SkillDecoder(nn.Module):
         """DDIM-sample raw action chunks ``(B, horizon, 10)`` for raw ``cond``."""
         self._check_cond(cond)
         g = self._global_cond(features(self.cfg, cond)[0])
-        x = ddim_sample(lambda x, t: self.net(x, t, g), (cond.shape[0], self.cfg.horizon, ACTION_DIM),
-                        self.sample_scheduler, steps or self.cfg.inference_steps, cond, generator)
+        x = ddim_sample_unet(self.net, g, (cond.shape[0], self.cfg.horizon, ACTION_DIM),
+                             self.sample_scheduler, steps or self.cfg.inference_steps, cond, generator)
         a = self.normalizers["action"].unnormalize(x)
         if self.cfg.relative:
             r = rot_dim(self.cfg.rotation)

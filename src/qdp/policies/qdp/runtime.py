@@ -126,6 +126,11 @@ class QdpPolicy:
         self.cloud_source = cloud_source
         self.terminal = terminal
         self.device = torch.device(device)
+        if inference_steps is not None:
+            most = min(d.cfg.train_steps for d in self.decoders.values())
+            if not 1 <= inference_steps <= most:
+                raise ValueError(f"inference_steps must be between 1 and {most} (the decoders' training steps), "
+                                 f"got {inference_steps}")
         self.inference_steps = inference_steps
         if action_steps is not None:
             most = min(d.cfg.horizon - d.cfg.n_obs_steps + 1 for d in self.decoders.values())
