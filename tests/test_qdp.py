@@ -361,3 +361,72 @@ def test_insert_keeps_the_leg_until_it_is_estimated_at_the_hole(tiny_policy, one
     assert grip(held, at_hole) == -1.0
     free = load_qdp("one_leg", dec, None, terminal=TerminalConfig(hold_until_at_hole=False))
     assert grip(free, obs) == -1.0
+
+
+# ----------------------------------------------------- sampling and augmentation
+def test_trailing_spacing_starts_from_the_last_training_step_and_bad_spacings_are_refused(tiny_policy):
+    from qdp.models.diffusion import make_schedulers
+
+    _, lead = make_schedulers(100, spacing="leading")
+    _, trail = make_schedulers(100, spacing="trailing")
+    lead.set_timesteps(4)
+    trail.set_timesteps(4)
+    assert lead.timesteps.tolist() == [75, 50, 25, 0] and trail.timesteps.tolist()[0] == 99
+    with pytest.raises(ValueError, match="unknown DDIM timestep spacing"):
+        make_schedulers(100, spacing="middle")
+    root, _ = tiny_policy
+    dec = load_model(root / "decoder_insert")
+    cond = torch.rand(2, dec.cfg.n_obs_steps, dec.cond_dim, generator=torch.Generator().manual_seed(0))
+    a = dec.sample(cond, generator=torch.Generator().manual_seed(3), steps=2, spacing="trailing")
+    b = dec.sample(cond, generator=torch.Generator().manual_seed(3), steps=2)
+    assert a.shape == b.shape and not torch.allclose(a, b)
+    decs = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
+    with pytest.raises(ValueError, match="unknown DDIM timestep spacing"):
+        load_qdp("one_leg", decs, root / "encoder", timestep_spacing="middle")
+
+
+def test_held_offset_augmentation_moves_the_held_part_and_the_actions_oppositely():
+    from qdp.policies.qdp.decoder import shift_held_part
+
+    torch.manual_seed(0)
+    cond, act = torch.rand(200, 2, 20), torch.rand(200, 16, 10)
+    act[:100, :, 9] = 1.0  # held over the whole chunk
+    act[100:, :, 9] = 1.0
+    act[100:, 12:, 9] = -1.0  # released inside the chunk
+    c0, a0 = cond.clone(), act.clone()
+    c, a = shift_held_part(cond, act, (0.004, 0.003), 0.006, 1.0)
+    assert torch.equal(cond, c0) and torch.equal(act, a0)  # inputs untouched
+    d = c[:, 0, :3] - cond[:, 0, :3]
+    assert torch.allclose(c[:, 1, :3] - cond[:, 1, :3], d, atol=1e-6)
+    assert torch.allclose(a[..., :3] - act[..., :3], -d[:, None].expand(-1, 16, -1), atol=1e-6)
+    assert torch.equal(c[..., 3:], cond[..., 3:]) and torch.equal(a[..., 3:], act[..., 3:])
+    assert (d[:100].norm(dim=-1) > 0).all() and (d[:100].norm(dim=-1) <= 0.006 + 1e-6).all()
+    assert torch.equal(d[100:], torch.zeros_like(d[100:]))
+    _, a_none = shift_held_part(cond, act, (0.004, 0.003), 0.006, 0.0)
+    assert torch.equal(a_none, act)
+
+
+def test_decoder_training_records_the_augmentation_and_refuses_bad_values(small_store, tmp_path):
+    from qdp.policies.qdp.decoder import SkillDecoder
+    from qdp.policies.qdp.train import train_decoder
+
+    cfg = override(TINY.decoder, held_offset_std=(0.004, 0.003))
+    res = train_decoder(small_store, "insert", tmp_path / "decoder_insert", cfg, TINY.decoder_train, progress=False)
+    assert res.steps == 2
+    assert load_model(tmp_path / "decoder_insert").cfg.held_offset_std == (0.004, 0.003)
+    with pytest.raises(ValueError, match="held_offset_std"):
+        train_decoder(small_store, "insert", tmp_path / "bad", override(TINY.decoder, held_offset_std=(-0.1, 0.0)),
+                      TINY.decoder_train, progress=False)
+
+
+def test_a_run_of_an_older_version_resumes_when_new_fields_keep_their_defaults():
+    from dataclasses import asdict
+
+    from qdp.policies.qdp.config import DecoderConfig
+    from qdp.training.loop import with_new_defaults
+
+    now = json.loads(json.dumps(asdict(DecoderConfig())))
+    old = {k: v for k, v in now.items() if k not in ("held_offset_std", "timestep_spacing")}
+    assert with_new_defaults(old, DecoderConfig()) == now
+    changed = json.loads(json.dumps(asdict(override(DecoderConfig(), held_offset_std=(0.004, 0.003)))))
+    assert with_new_defaults(old, DecoderConfig()) != changed

@@ -14,7 +14,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      repetitions=args.repetitions, envs=args.envs, workers=args.workers, seed=args.seed,
                      breakdown=args.breakdown, checkpoint_step=args.checkpoint_step,
                      encoder_step=args.encoder_step, action_steps=args.action_steps,
-                     inference_steps=args.inference_steps,
+                     inference_steps=args.inference_steps, timestep_spacing=args.timestep_spacing,
                      hold_until_at_hole=False if args.release_anywhere else None)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
@@ -88,6 +88,9 @@ def register(sub) -> None:
     e.add_argument("--inference-steps", type=int, default=None,
                    help="QDP: DDIM denoising steps per chunk (default: the decoders' inference_steps, 8); "
                         "fewer is faster")
+    e.add_argument("--timestep-spacing", default=None, choices=["leading", "trailing", "linspace"],
+                   help="QDP: where the DDIM steps lie (default: the decoders', leading); trailing starts "
+                        "from the last training step, which few steps need")
     e.add_argument("--release-anywhere", action="store_true",
                    help="QDP: let the insert decoder open the gripper anywhere (default: it keeps the leg "
                         "until the leg is estimated at the hole)")

@@ -45,7 +45,8 @@ def _cmd_decoder(args: argparse.Namespace) -> int:
     from qdp.policies.qdp.train import train_decoder
 
     p = get_preset(args.preset)
-    cfg = override(p.decoder, rotation=args.rotation)
+    cfg = override(p.decoder, rotation=args.rotation,
+                   held_offset_std=tuple(args.held_offset_std) if args.held_offset_std else None)
     skills = [s.name.lower() for s in Skill] if args.skill == "all" else [Skill.parse(args.skill).name.lower()]
     out = {}
     for sk in skills:
@@ -114,6 +115,10 @@ def register(sub) -> None:
     d = tsub.add_parser("decoder", help="a skill's diffusion action decoder (or all four)")
     common(d, rotation=True)
     d.add_argument("--skill", default="all", help="stabilize | grasp | insert | screw | all")
+    d.add_argument("--held-offset-std", type=float, nargs=2, default=None, metavar=("XY", "Z"),
+                   help="in-hand offset augmentation (metres, e.g. 0.004 0.003): windows whose gripper stays "
+                        "closed move the held part by a random offset and the actions by its opposite; "
+                        "meant for --skill insert (default: the preset's, off in cpu)")
     d.set_defaults(func=_cmd_decoder)
     for kind, text in (("bc", "the BC baseline (cloud + proprioception -> action chunk, regression)"),
                        ("dp3", "the DP3 baseline (compact point encoder + diffusion decoder)")):

@@ -56,6 +56,8 @@ class EvalConfig:
     """QDP: actions executed per chunk before the next is sampled (default: the decoders' 8)."""
     inference_steps: int | None = None
     """QDP and QDP-A: DDIM steps per chunk (default: each decoder's ``inference_steps``, 8 in ``cpu``)."""
+    timestep_spacing: str | None = None
+    """QDP and QDP-A: where the DDIM steps lie (default: each decoder's, ``leading``)."""
     hold_until_at_hole: bool | None = None
     """QDP: insert keeps the leg until it is estimated at the hole (None: the runtime's default,
     on; False: the decoder may let go anywhere, as before that rule)."""
@@ -126,7 +128,8 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
         terminal = TerminalConfig() if cfg.hold_until_at_hole is None else \
             TerminalConfig(hold_until_at_hole=cfg.hold_until_at_hole)
         return QdpPolicy(spec, decs, enc, cloud_source=cs, terminal=terminal, seed=cfg.seed, n_envs=n,
-                         action_steps=cfg.action_steps, inference_steps=cfg.inference_steps)
+                         action_steps=cfg.action_steps, inference_steps=cfg.inference_steps,
+                         timestep_spacing=cfg.timestep_spacing)
 
     return make
 

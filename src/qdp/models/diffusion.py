@@ -8,13 +8,25 @@ from typing import Callable
 import torch
 
 
-def make_schedulers(train_steps: int = 100, prediction_type: str = "epsilon"):
-    """``(DDPM for training, DDIM for sampling)``: squared-cosine schedule, clipped samples."""
+SPACINGS = ("leading", "trailing", "linspace")
+
+
+def make_schedulers(train_steps: int = 100, prediction_type: str = "epsilon", spacing: str = "leading"):
+    """``(DDPM for training, DDIM for sampling)``: squared-cosine schedule, clipped samples.
+
+    ``spacing`` places the DDIM steps (``diffusers``' ``timestep_spacing``): ``leading``, Diffusion
+    Policy's, starts ``train_steps / steps`` below the last training step (at 75 of 100 for 4
+    steps, where a quarter of the signal is left, so the pure noise it starts from is off the
+    schedule); ``trailing`` starts at the last step (99), which is what few steps need.
+    """
     from diffusers import DDIMScheduler, DDPMScheduler
 
+    if spacing not in SPACINGS:
+        raise ValueError(f"unknown DDIM timestep spacing {spacing!r}; choose one of {list(SPACINGS)}")
     kw = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
               prediction_type=prediction_type)
-    return DDPMScheduler(**kw, variance_type="fixed_small"), DDIMScheduler(**kw, set_alpha_to_one=True, steps_offset=0)
+    return (DDPMScheduler(**kw, variance_type="fixed_small"),
+            DDIMScheduler(**kw, set_alpha_to_one=True, steps_offset=0, timestep_spacing=spacing))
 
 
 @torch.no_grad()

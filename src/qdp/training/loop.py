@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import random
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -113,6 +113,19 @@ def _comparable(run_config: dict | None) -> dict | None:
     return {**run_config, "train": train}
 
 
+def with_new_defaults(stored: dict | None, cfg) -> dict | None:
+    """A stored model configuration completed with the defaults of fields added to ``cfg``'s
+    dataclass since it was written, so a run folder of an older version resumes when the new
+    fields are left at their defaults (and is refused when they are not)."""
+    if not isinstance(stored, dict) or not is_dataclass(cfg):
+        return stored
+    out = dict(stored)
+    for f in fields(cfg):
+        if f.name not in out and f.default is not MISSING:
+            out[f.name] = json.loads(json.dumps(f.default))
+    return out
+
+
 def train(model: TrainableModel, train_ds: Dataset, val_ds: Dataset | None, cfg: TrainConfig, run_dir: str | Path,
           *, resume: bool = True, progress: bool = True, extra_meta: dict[str, Any] | None = None,
           tensorboard: bool = True, wandb: bool = False) -> TrainResult:
@@ -147,7 +160,10 @@ def train(model: TrainableModel, train_ds: Dataset, val_ds: Dataset | None, cfg:
     if resume and latest.is_file():
         path = ck_dir / latest.read_text().strip()
         meta = read_meta(path, model.kind)
-        if _comparable(meta.get("run_config")) != _comparable(json.loads(json.dumps(run_config))):
+        stored = meta.get("run_config")
+        if isinstance(stored, dict):
+            stored = {**stored, "model": with_new_defaults(stored.get("model"), getattr(model, "cfg", None))}
+        if _comparable(stored) != _comparable(json.loads(json.dumps(run_config))):
             raise CheckpointError(
                 f"{run_dir} holds a run of another configuration; pass a new output folder or --no-resume")
         load_state(model, load_tensors(path, "model"), str(path))

@@ -64,12 +64,21 @@ class DecoderConfig:
     horizon / n_obs_steps / n_action_steps: Diffusion Policy's 16 / 2 / 8 (the robot executes
     8 actions per chunk). down_dims, step_embed_dim, kernel_size, n_groups: the U-Net.
     train_steps: DDPM steps (100, ``squaredcos_cap_v2``, epsilon prediction, clipped samples);
-    inference_steps: DDIM steps at run time. cond_noise_pos (m) / cond_noise_rot (rad): Gaussian
+    inference_steps: DDIM steps at run time; timestep_spacing where they lie (``leading``, Diffusion
+    Policy's; ``trailing`` starts from the last training step: :func:`qdp.models.diffusion.make_schedulers`).
+    cond_noise_pos (m) / cond_noise_rot (rad): Gaussian
     noise added to the true conditioning states while training, so the decoder tolerates the
     encoder's estimation errors at run time (0 reproduces the paper; more than a fraction of the
     1.5 mm insertion clearance teaches the decoder to ignore the offsets insertion needs).
     relative: add ``P_j - P_i`` and ``P_i - p_e`` to the condition and predict action positions
     relative to the end-effector (:func:`qdp.policies.qdp.decoder.features`; False = the paper).
+    held_offset_std (m, xy and z) / held_offset_max (m) / held_offset_prob: in-hand offset
+    augmentation (ours; 0 = off, the paper). For a training window whose gripper command stays
+    closed over the whole chunk, the held part is moved by a random offset d in the hand
+    (``P_i + d`` in both observed steps) and the chunk's end-effector positions by ``-d``, which
+    is what brings a rigidly held part along the demonstrated path. The scripted grasp holds a
+    leg within about 1.4 mm of the same place; the learned grasp does not, and inserts that start
+    with the leg several millimetres off in the hand fail. Meant for insert.
     """
 
     horizon: int = 16
@@ -81,11 +90,15 @@ class DecoderConfig:
     n_groups: int = 8
     train_steps: int = 100
     inference_steps: int = 8
+    timestep_spacing: str = "leading"
     rotation: str = "rotinv"
     relative: bool = True
     cond_noise_pos: float = 0.0005
     cond_noise_rot: float = 0.01
     screw_cap: int | None = None
+    held_offset_std: tuple[float, float] = (0.0, 0.0)
+    held_offset_max: float = 0.012
+    held_offset_prob: float = 0.5
 
 
 @dataclass

@@ -48,6 +48,28 @@ def features(cfg: DecoderConfig, cond: torch.Tensor, action: torch.Tensor | None
     return f, torch.cat([action[..., :3] - origin[:, None], action[..., 3:]], dim=-1)
 
 
+def shift_held_part(cond: torch.Tensor, action: torch.Tensor, std: tuple[float, float], max_norm: float,
+                    prob: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """In-hand offset augmentation (:class:`~qdp.policies.qdp.config.DecoderConfig`).
+
+    ``cond (B, n_obs, cond_dim)`` and ``action (B, T, 10)`` raw. Each window whose gripper
+    command (``action[..., 9] > 0``: closed) holds over the whole chunk is, with probability
+    ``prob``, given an offset ``d ~ N(0, diag(sx, sx, sz))`` (metres, clipped to ``max_norm``):
+    the held part's position becomes ``P_i + d`` and the actions' positions ``a - d``. New tensors;
+    the inputs are not modified.
+    """
+    B = cond.shape[0]
+    sx, sz = float(std[0]), float(std[1])
+    d = torch.randn(B, 3, device=cond.device, dtype=cond.dtype) * cond.new_tensor([sx, sx, sz])
+    n = d.norm(dim=-1, keepdim=True)
+    d = d * torch.clamp(max_norm / n.clamp_min(1e-12), max=1.0)
+    use = (action[..., 9] > 0).all(-1) & (torch.rand(B, device=cond.device) < prob)
+    d = d * use[:, None].to(d)
+    cond = torch.cat([cond[..., :3] + d[:, None], cond[..., 3:]], dim=-1)
+    action = torch.cat([action[..., :3] - d[:, None], action[..., 3:]], dim=-1)
+    return cond, action
+
+
 def feature_dim(cfg: DecoderConfig) -> int:
     return cond_dim(cfg) + (6 if cfg.relative else 0)
 
@@ -70,7 +92,11 @@ class SkillDecoder(nn.Module):
         if missing:
             raise ValueError(f"decoder normalisers missing {sorted(missing)}")
         self.normalizers = normalizers
-        self.train_scheduler, self.sample_scheduler = make_schedulers(cfg.train_steps, "epsilon")
+        if min(cfg.held_offset_std) < 0 or cfg.held_offset_max < 0 or not 0 <= cfg.held_offset_prob <= 1:
+            raise ValueError(f"held_offset_std {cfg.held_offset_std} and held_offset_max {cfg.held_offset_max} must be "
+                             f">= 0 and held_offset_prob {cfg.held_offset_prob} within [0, 1]")
+        self.train_scheduler, self.sample_scheduler = make_schedulers(cfg.train_steps, "epsilon", cfg.timestep_spacing)
+        self._samplers = {cfg.timestep_spacing: self.sample_scheduler}
         r = rot_dim(cfg.rotation)
         noise = torch.zeros(self.cond_dim)
         noise[:3] = cfg.cond_noise_pos
@@ -99,6 +125,9 @@ class SkillDecoder(nn.Module):
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         cond, action = batch["cond"], batch["action"]
         self._check_cond(cond)
+        if self.training and any(v > 0 for v in self.cfg.held_offset_std):
+            cond, action = shift_held_part(cond, action, self.cfg.held_offset_std, self.cfg.held_offset_max,
+                                           self.cfg.held_offset_prob)
         if self.training and bool((self.cond_noise > 0).any()):
             cond = cond + torch.randn_like(cond) * self.cond_noise.to(cond)
         cond, action = features(self.cfg, cond, action)
@@ -112,12 +141,16 @@ class SkillDecoder(nn.Module):
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None,
-               steps: int | None = None) -> torch.Tensor:
-        """DDIM-sample raw action chunks ``(B, horizon, 10)`` for raw ``cond``."""
+               steps: int | None = None, spacing: str | None = None) -> torch.Tensor:
+        """DDIM-sample raw action chunks ``(B, horizon, 10)`` for raw ``cond``; ``steps`` and
+        ``spacing`` override the config's ``inference_steps`` and ``timestep_spacing``."""
         self._check_cond(cond)
+        spacing = spacing or self.cfg.timestep_spacing
+        if spacing not in self._samplers:
+            self._samplers[spacing] = make_schedulers(self.cfg.train_steps, "epsilon", spacing)[1]
         g = self._global_cond(features(self.cfg, cond)[0])
         x = ddim_sample_unet(self.net, g, (cond.shape[0], self.cfg.horizon, ACTION_DIM),
-                             self.sample_scheduler, steps or self.cfg.inference_steps, cond, generator)
+                             self._samplers[spacing], steps or self.cfg.inference_steps, cond, generator)
         a = self.normalizers["action"].unnormalize(x)
         if self.cfg.relative:
             r = rot_dim(self.cfg.rotation)

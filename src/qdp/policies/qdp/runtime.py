@@ -94,13 +94,15 @@ class QdpPolicy:
         terminal: thresholds of the terminal checks.
         seed: seed of the diffusion sampling noise.
         n_envs: number of environments served by :meth:`act_batch`.
-        inference_steps: DDIM steps (default: each decoder's). action_steps: actions executed per
+        inference_steps: DDIM steps (default: each decoder's); timestep_spacing: where they lie
+            (default: each decoder's; ``trailing`` for few steps). action_steps: actions executed per
             chunk before re-planning (default: each decoder's ``n_action_steps``, 8).
     """
 
     def __init__(self, furniture: FurnitureSpec | str, decoders: dict, encoder: QueryCentricEncoder | None = None,
                  cloud_source=None, terminal: TerminalConfig = TerminalConfig(), seed: int = 0, n_envs: int = 1,
-                 device: str = "cpu", inference_steps: int | None = None, action_steps: int | None = None):
+                 device: str = "cpu", inference_steps: int | None = None, action_steps: int | None = None,
+                 timestep_spacing: str | None = None):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
         self.decoders = {Skill.parse(k): v.eval().to(device) for k, v in decoders.items()}
         if not self.decoders:
@@ -132,6 +134,12 @@ class QdpPolicy:
                 raise ValueError(f"inference_steps must be between 1 and {most} (the decoders' training steps), "
                                  f"got {inference_steps}")
         self.inference_steps = inference_steps
+        if timestep_spacing is not None:
+            from qdp.models.diffusion import SPACINGS
+
+            if timestep_spacing not in SPACINGS:
+                raise ValueError(f"unknown DDIM timestep spacing {timestep_spacing!r}; choose one of {list(SPACINGS)}")
+        self.timestep_spacing = timestep_spacing
         if action_steps is not None:
             most = min(d.cfg.horizon - d.cfg.n_obs_steps + 1 for d in self.decoders.values())
             if not 1 <= action_steps <= most:
@@ -240,7 +248,8 @@ class QdpPolicy:
             dec = self.decoders[skill]
             cond = torch.as_tensor(np.stack([np.stack(self.slots[envs[b]].hist) for b in bs]), dtype=torch.float32,
                                    device=self.device)
-            chunk = dec.sample(cond, generator=self.gen, steps=self.inference_steps).cpu().numpy()
+            chunk = dec.sample(cond, generator=self.gen, steps=self.inference_steps,
+                               spacing=self.timestep_spacing).cpu().numpy()
             start = self.n_obs - 1
             for b, c in zip(bs, chunk):
                 self.slots[envs[b]].queue.extend(c[start:start + (self.action_steps or dec.cfg.n_action_steps)])
