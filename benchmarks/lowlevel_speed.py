@@ -2,6 +2,9 @@
 + encoder + DDIM decoder) at batch 1 and batched across environments, and training throughput
 (samples/s of one optimiser step on a batch of the preset's size) for every preset.
 
+`plain_*` fields time the decoder on the plain PyTorch path (nn.Conv1d, FiLM per block and step) in
+the same run, so the gain of our inference shortcuts is a ratio measured on one machine at one time.
+
 Models are freshly initialised from the preset configs (speed does not depend on the weights), so
 the benchmark needs no trained checkpoint. Medians of repeated timings.
 
@@ -51,6 +54,22 @@ def build(preset: str):
     return p, spec, enc, dec
 
 
+def plain_sample(dec, cond):
+    """The decoder's DDIM loop on the plain PyTorch path: ``nn.Conv1d``'s own convolution and each
+    block's FiLM layer run per denoising step (what our two inference shortcuts replace)."""
+    from qdp.models.diffusion import ddim_sample
+    from qdp.models.unet1d import Conv1d
+    from qdp.policies.qdp.decoder import ACTION_DIM, features
+
+    g = dec._global_cond(features(dec.cfg, cond)[0])
+    Conv1d.im2col = False
+    try:
+        return ddim_sample(lambda x, t: dec.net(x, t, g), (cond.shape[0], dec.cfg.horizon, ACTION_DIM),
+                           dec.sample_scheduler, dec.cfg.inference_steps, cond)
+    finally:
+        Conv1d.im2col = True
+
+
 def inference(preset: str, batches: list[int], reps: int, steps_list: list[int] = ()) -> dict:
     from qdp.perception.synthetic import SyntheticCloud
 
@@ -73,10 +92,12 @@ def inference(preset: str, batches: list[int], reps: int, steps_list: list[int] 
             t_enc = _median_ms(lambda: enc.estimate(pts, ee, q), reps)
             t_dec = _median_ms(lambda: dec.sample(cond), reps)
             by_steps = {k: _median_ms(lambda: dec.sample(cond, steps=k), reps) for k in steps_list}
+            t_plain = _median_ms(lambda: plain_sample(dec, cond), reps)
         total = t_cloud + t_enc + t_dec
         row = {"cloud_ms": round(t_cloud, 2), "encoder_ms": round(t_enc, 2),
                "decoder_ms": round(t_dec, 2), "chunk_ms": round(total, 2),
-               "chunk_ms_per_env": round(total / B, 2)}
+               "chunk_ms_per_env": round(total / B, 2),
+               "plain_decoder_ms": round(t_plain, 2), "plain_chunk_ms": round(t_cloud + t_enc + t_plain, 2)}
         if by_steps:
             row["by_inference_steps"] = {
                 str(k): {"decoder_ms": round(ms, 2), "chunk_ms": round(t_cloud + t_enc + ms, 2),

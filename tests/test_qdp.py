@@ -43,6 +43,23 @@ def test_unet_keeps_the_chunk_shape_and_uses_the_condition():
         net(x, 0, torch.randn(3, 5))
 
 
+def test_inference_convolution_matches_pytorchs_and_training_keeps_autograd():
+    from qdp.models.unet1d import Conv1d
+
+    torch.manual_seed(0)
+    for k, B in ((5, 1), (5, 3), (1, 2)):
+        conv = Conv1d(12, 20, k, padding=k // 2)
+        ref = torch.nn.Conv1d(12, 20, k, padding=k // 2)
+        ref.load_state_dict(conv.state_dict())
+        x = torch.randn(B, 12, 8)
+        with torch.no_grad():
+            y = conv(x)
+            assert y.shape == (B, 20, 8) and torch.allclose(y, ref(x), atol=1e-5)
+    y = conv(torch.randn(2, 12, 8, requires_grad=True))
+    y.sum().backward()
+    assert conv.weight.grad is not None
+
+
 def test_precomputed_films_give_the_per_block_output_and_sampling_uses_them():
     from qdp.models.diffusion import ddim_sample, ddim_sample_unet, make_schedulers
 

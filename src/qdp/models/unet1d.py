@@ -31,12 +31,32 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat([x.sin(), x.cos()], dim=-1)
 
 
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` (stride 1, same padding) that, without autograd, runs as one matrix product
+    over the unfolded input: for the short sequences here (``T`` = 16, 8, 4) and batch 1,
+    PyTorch's CPU convolution falls back to a path that costs several times the product itself.
+    Same weights and state dict as ``nn.Conv1d``; equal outputs up to float rounding. Set the class
+    attribute ``im2col = False`` to run PyTorch's convolution everywhere (benchmarks compare both)."""
+
+    im2col: bool = True
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.im2col or torch.is_grad_enabled() or x.device.type != "cpu" or self.stride[0] != 1 or self.groups != 1 \
+                or self.dilation[0] != 1 or self.bias is None or self.padding_mode != "zeros" or isinstance(self.padding, str):
+            return super().forward(x)
+        B, C, T = x.shape
+        k, pad = self.kernel_size[0], self.padding[0]
+        cols = F.pad(x, (pad, pad)).unfold(2, k, 1).permute(0, 2, 1, 3).reshape(B * T, C * k)  # (B*T, C*k)
+        y = torch.addmm(self.bias, cols, self.weight.reshape(self.out_channels, C * k).t())  # (B*T, C_out)
+        return y.reshape(B, T, self.out_channels).transpose(1, 2)
+
+
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish, length-preserving."""
 
     def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int = 8):
         super().__init__(
-            nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
+            Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(n_groups, c_out),
             nn.Mish(),
         )
@@ -56,7 +76,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.predict_scale = predict_scale
         self.c_out = c_out
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, c_out * (2 if predict_scale else 1)))
-        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.residual = Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None, film: torch.Tensor | None = None) -> torch.Tensor:
         """``x (B, C_in, T)``, ``cond (B, cond_dim)`` -> ``(B, C_out, T)``; or, instead of ``cond``,
@@ -118,7 +138,7 @@ class ConditionalUnet1D(nn.Module):
                 res(b * 2, a), res(a, a), nn.ConvTranspose1d(a, a, 4, stride=2, padding=1),
             ]))
         self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
-                                   nn.Conv1d(down_dims[0], action_dim, 1))
+                                   Conv1d(down_dims[0], action_dim, 1))
         # residual blocks in the order forward() runs them (plain list: no second registration)
         self._res_order = [m for lvl in self.down for m in lvl[:2]] + list(self.mid) + \
             [m for lvl in self.up for m in lvl[:2]]
