@@ -38,13 +38,29 @@ def main() -> int:
                     help="ship DIR/encoder instead of the policy's (e.g. one fine-tuned on on-policy states)")
     ap.add_argument("--encoder-command", default=None,
                     help="the commands that made --encoder (recorded in the manifest)")
+    ap.add_argument("--model", action="append", default=[], metavar="NAME=DIR",
+                    help="ship DIR/NAME instead of the policy's, e.g. decoder_insert=runs/qdp_sq_held (repeatable)")
+    ap.add_argument("--model-command", action="append", default=[], metavar="NAME=COMMAND",
+                    help="the command that made a --model (recorded in the manifest; one per --model)")
     a = ap.parse_args()
     if a.encoder and not a.encoder_command:
         ap.error("--encoder needs --encoder-command: the manifest must say how that encoder was made")
+    sources, commands = {}, {}
+    for flag, items, into in (("--model", a.model, sources), ("--model-command", a.model_command, commands)):
+        for item in items:
+            name, sep, value = item.partition("=")
+            if not sep or name not in MODELS or not value:
+                ap.error(f"{flag} {item!r}: expected NAME=VALUE with NAME one of {list(MODELS)}")
+            into[name] = value
+    if a.encoder:
+        sources["encoder"], commands["encoder"] = a.encoder, a.encoder_command
+    if set(sources) != set(commands):
+        ap.error(f"every --model needs its --model-command: the manifest must say how it was made "
+                 f"(models {sorted(sources)}, commands {sorted(commands)})")
     out = Path("checkpoints") / a.name
     manifest = {"collect": a.collect, "models": {}}
     for name, cmd in MODELS.items():
-        src = Path(a.encoder if name == "encoder" and a.encoder else a.policy) / name / "model"
+        src = Path(sources.get(name, a.policy)) / name / "model"
         if not (src / "meta.json").is_file():
             print(f"{src} is missing: train it first ({cmd.format(store=a.store, policy=a.policy)})", file=sys.stderr)
             return 2
@@ -59,7 +75,7 @@ def main() -> int:
         save_file({k: v.half() if v.is_floating_point() else v for k, v in t.items()}, str(dst / "model.safetensors"))
         w = (dst / "model.safetensors").read_bytes()
         meta = json.loads((dst / "meta.json").read_text())
-        command = a.encoder_command if name == "encoder" and a.encoder else cmd.format(store=a.store, policy=a.policy)
+        command = commands.get(name) or cmd.format(store=a.store, policy=a.policy)
         manifest["models"][name] = {"command": command, "step": meta.get("step"),
                                     "dtype": "float16",
                                     "bytes": len(w), "sha256": hashlib.sha256(w).hexdigest()}

@@ -423,6 +423,12 @@ def test_held_offset_augmentation_moves_the_held_part_and_the_actions_oppositely
     assert torch.equal(a_none, act)
 
 
+def test_the_cpu_preset_augments_only_the_insert_decoder():
+    cpu = get_preset("cpu")
+    assert cpu.decoder_for("insert").held_offset_std == (0.004, 0.003)
+    assert all(cpu.decoder_for(s).held_offset_std == (0.0, 0.0) for s in ("stabilize", "grasp", "screw"))
+
+
 def test_decoder_training_records_the_augmentation_and_refuses_bad_values(small_store, tmp_path):
     from qdp.policies.qdp.decoder import SkillDecoder
     from qdp.policies.qdp.train import train_decoder

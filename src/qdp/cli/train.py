@@ -45,11 +45,11 @@ def _cmd_decoder(args: argparse.Namespace) -> int:
     from qdp.policies.qdp.train import train_decoder
 
     p = get_preset(args.preset)
-    cfg = override(p.decoder, rotation=args.rotation,
-                   held_offset_std=tuple(args.held_offset_std) if args.held_offset_std else None)
     skills = [s.name.lower() for s in Skill] if args.skill == "all" else [Skill.parse(args.skill).name.lower()]
     out = {}
     for sk in skills:
+        cfg = override(p.decoder_for(sk), rotation=args.rotation,
+                       held_offset_std=tuple(args.held_offset_std) if args.held_offset_std else None)
         res = train_decoder(args.store, sk, Path(args.out) / f"decoder_{sk}", cfg,
                             override(p.decoder_train_for(sk), **_overrides(args)), resume=not args.no_resume,
                             progress=not args.quiet)
@@ -118,7 +118,8 @@ def register(sub) -> None:
     d.add_argument("--held-offset-std", type=float, nargs=2, default=None, metavar=("XY", "Z"),
                    help="in-hand offset augmentation (metres, e.g. 0.004 0.003): windows whose gripper stays "
                         "closed move the held part by a random offset and the actions by its opposite; "
-                        "meant for --skill insert (default: the preset's, off in cpu)")
+                        "meant for --skill insert (default: the preset's; cpu: 0.004 0.003 for insert, off for "
+                        "the other skills; 0 0 turns it off)")
     d.set_defaults(func=_cmd_decoder)
     for kind, text in (("bc", "the BC baseline (cloud + proprioception -> action chunk, regression)"),
                        ("dp3", "the DP3 baseline (compact point encoder + diffusion decoder)")):

@@ -131,6 +131,13 @@ class Preset:
     decoder_train: TrainConfig = field(default_factory=TrainConfig)
     decoder_steps: dict = field(default_factory=dict)
     """Per-skill optimiser steps overriding ``decoder_train.steps`` (the precision skills)."""
+    decoder_skill: dict = field(default_factory=dict)
+    """Per-skill ``DecoderConfig`` fields overriding ``decoder`` (``{"insert": {...}}``)."""
+
+    def decoder_for(self, skill: str) -> DecoderConfig:
+        from dataclasses import replace
+
+        return replace(self.decoder, **self.decoder_skill.get(skill, {}))
 
     def decoder_train_for(self, skill: str) -> TrainConfig:
         from dataclasses import replace
@@ -146,6 +153,7 @@ PRESETS: dict[str, Preset] = {
         encoder_train=TrainConfig(steps=4000, batch_size=32, lr=1e-3, warmup_steps=200, threads=1),
         decoder_train=TrainConfig(steps=3000, batch_size=64, lr=1e-3, warmup_steps=200, threads=1),
         decoder_steps={"insert": 8000, "screw": 8000},
+        decoder_skill={"insert": {"held_offset_std": (0.004, 0.003)}},
     ),
     "paper": Preset(
         encoder=EncoderConfig(n_points=4096, pointnet_dims=(64, 128, 256, 512), point_feat=512, embed_dim=64,
