@@ -427,6 +427,7 @@ def test_the_cpu_preset_augments_only_the_insert_decoder():
     cpu = get_preset("cpu")
     assert cpu.decoder_for("insert").held_offset_std == (0.004, 0.003)
     assert all(cpu.decoder_for(s).held_offset_std == (0.0, 0.0) for s in ("stabilize", "grasp", "screw"))
+    assert [cpu.decoder_train_for(s).steps for s in ("stabilize", "grasp", "insert", "screw")] == [3000, 8000, 8000, 8000]
 
 
 def test_decoder_training_records_the_augmentation_and_refuses_bad_values(small_store, tmp_path):

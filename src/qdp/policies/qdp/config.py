@@ -152,7 +152,7 @@ PRESETS: dict[str, Preset] = {
         decoder=DecoderConfig(),
         encoder_train=TrainConfig(steps=4000, batch_size=32, lr=1e-3, warmup_steps=200, threads=1),
         decoder_train=TrainConfig(steps=3000, batch_size=64, lr=1e-3, warmup_steps=200, threads=1),
-        decoder_steps={"insert": 8000, "screw": 8000},
+        decoder_steps={"grasp": 8000, "insert": 8000, "screw": 8000},
         decoder_skill={"insert": {"held_offset_std": (0.004, 0.003)}},
     ),
     "paper": Preset(
