@@ -379,7 +379,12 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
     label = result.get("label") or result.get("name")
     what = f"{result['furniture']}" + (f", randomness {result['randomness']}" if result.get("randomness") else "")
     title = title or f"{label} on {what}: success and failure flows over {N} roll-outs"
-    _text(d, (W / 2, 16), title, f_title, anchor="ma")
+    font = f_title
+    for size in (20, 18, 16, 14):  # a long row label shrinks the title rather than running off the image
+        if _text_size(d, title, font)[0] <= W - 20:
+            break
+        font = _font(size)
+    _text(d, (W / 2, 16), title, font, anchor="ma")
     _text(d, (W / 2, 46), "band widths proportional to roll-outs; failures branch off at the skill that failed, "
                           "split by cause", f_small, fill=(90, 90, 90), anchor="ma")
 
