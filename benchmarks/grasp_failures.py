@@ -47,29 +47,19 @@ def classify(leg0: np.ndarray, leg: np.ndarray, ee: np.ndarray, width: float, su
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", default="qdp-a", choices=["qdp-a", "qdp"])
-    ap.add_argument("--policy-dir", default="runs/qdp_sq")
-    ap.add_argument("--encoder-dir", default=None)
-    ap.add_argument("--rollouts", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=20_000)
-    ap.add_argument("--envs", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    ap.add_argument("--out", default=None)
+    from qdp.evaluation.harness import add_rollout_arguments
+
+    add_rollout_arguments(ap)
     a = ap.parse_args()
     import torch
 
     from qdp.assembly.skills import Skill
-    from qdp.evaluation.harness import EvalConfig, make_policy_factory
-    from qdp.evaluation.lockstep import run_lockstep
-    from qdp.sim.env import AssemblyEnv
+    from qdp.evaluation.harness import EvalConfig, run_rollouts
 
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
     cfg = EvalConfig(policy=a.policy, policy_dir=a.policy_dir, encoder_dir=a.encoder_dir, rollouts=a.rollouts,
-                     repetitions=1, seed=a.seed)
-    env0 = AssemblyEnv(furniture=cfg.furniture)
-    spec = env0.furniture
-    env0.close()
+                     repetitions=1, seed=a.seed, envs=a.envs)
     first, last = {}, {}
 
     def on_step(slot, env, sd, query, obs, action):
@@ -79,16 +69,13 @@ def main() -> int:
             first.setdefault(sd, rec)
             last[sd] = rec
 
-    results = run_lockstep(lambda: AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness),
-                           make_policy_factory(cfg, spec), [s for _, s in cfg.seeds()], n_envs=a.envs,
-                           progress=False, on_step=on_step)
+    results = run_rollouts(cfg, on_step)
     from qdp.assembly.predicates import SkillTolerances
     from qdp.assembly.transforms import make_pose, pose_inv, quat_to_mat
 
     tol = SkillTolerances()
     counts, steps, offsets = collections.Counter(), collections.defaultdict(list), collections.defaultdict(list)
-    for r in results:
-        d = r.as_dict()
+    for d in results:
         g = [o for o in d["outcomes"] if o["skill"] == "grasp"]
         if not g or d["seed"] not in last:
             continue

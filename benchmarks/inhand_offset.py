@@ -44,27 +44,19 @@ def demo_offsets(store_path: str) -> np.ndarray:
 def rollout_offsets(policy: str, policy_dir: str, encoder_dir: str | None, rollouts: int, seed: int, envs: int):
     """``[(insert succeeded, (3,) offset)]`` for every roll-out that reached insert."""
     from qdp.assembly.skills import Skill
-    from qdp.evaluation.harness import EvalConfig, make_policy_factory
-    from qdp.evaluation.lockstep import run_lockstep
-    from qdp.sim.env import AssemblyEnv
+    from qdp.evaluation.harness import EvalConfig, run_rollouts
 
     cfg = EvalConfig(policy=policy, policy_dir=policy_dir, encoder_dir=encoder_dir, rollouts=rollouts,
-                     repetitions=1, seed=seed)
-    env0 = AssemblyEnv(furniture=cfg.furniture)
-    spec = env0.furniture
-    env0.close()
+                     repetitions=1, seed=seed, envs=envs)
     first = {}
 
     def on_step(slot, env, sd, query, obs, action):
         if Skill(query.skill) == Skill.INSERT and sd not in first:
             first[sd] = np.asarray(obs["parts"][query.part][:3]) - np.asarray(obs["robot"]["ee_pos"])
 
-    results = run_lockstep(lambda: AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness),
-                           make_policy_factory(cfg, spec), [s for _, s in cfg.seeds()], n_envs=envs,
-                           progress=False, on_step=on_step)
+    results = run_rollouts(cfg, on_step)
     rows = []
-    for r in results:
-        d = r.as_dict()
+    for d in results:
         ok = [o["success"] for o in d["outcomes"] if o["skill"] == "insert"]
         if ok and d["seed"] in first:
             rows.append((bool(ok[0]), first[d["seed"]]))
@@ -79,14 +71,13 @@ def _summary(dev_mm: np.ndarray) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--store", default="data/square_table_med.zarr", help="the demonstrations the decoders learned from")
-    ap.add_argument("--policy", default="qdp-a", choices=["qdp-a", "qdp"])
-    ap.add_argument("--policy-dir", default="runs/qdp_sq")
-    ap.add_argument("--encoder-dir", default=None)
-    ap.add_argument("--rollouts", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=20_000)
-    ap.add_argument("--envs", type=int, default=10)
-    ap.add_argument("--out", default=None)
+    from qdp.evaluation.harness import add_rollout_arguments
+
+    add_rollout_arguments(ap)
     a = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
     demo = demo_offsets(a.store)
     mean = demo.mean(0)

@@ -106,3 +106,15 @@ def test_learned_policies_run_through_the_harness_with_diagnostics(small_store, 
                 assert o["est_error_mm"]["part_pos"] > 0
             else:
                 assert o["est_error_mm"] is None
+
+
+def test_run_rollouts_feeds_every_step_to_the_hook_and_writes_nothing(tmp_path, monkeypatch):
+    from qdp.evaluation.harness import run_rollouts
+
+    monkeypatch.chdir(tmp_path)
+    seen = []
+    eps = run_rollouts(EvalConfig(policy="expert", policy_dir=None, rollouts=1, repetitions=1, envs=1),
+                       on_step=lambda slot, env, seed, query, obs, action: seen.append((seed, int(query.skill))))
+    assert len(eps) == 1 and eps[0]["seed"] == 20_000
+    assert len(seen) == eps[0]["steps"] and {s for _, s in seen} == {0, 1, 2, 3}
+    assert [p.name for p in tmp_path.iterdir() if p.name != "MUJOCO_LOG.TXT"] == []  # MuJoCo logs its warnings there

@@ -313,6 +313,36 @@ def record_videos(cfg: EvalConfig, n: int, out_dir: str | Path, camera: str = "f
     return paths
 
 
+def add_rollout_arguments(ap) -> None:
+    """The arguments of a one-repetition diagnostic run (``--policy``, ``--policy-dir``,
+    ``--encoder-dir``, ``--rollouts``, ``--seed``, ``--envs``, ``--threads``, ``--out``)."""
+    ap.add_argument("--policy", default="qdp-a", choices=["qdp-a", "qdp"])
+    ap.add_argument("--policy-dir", default="runs/qdp_sq")
+    ap.add_argument("--encoder-dir", default=None)
+    ap.add_argument("--rollouts", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=20_000)
+    ap.add_argument("--envs", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    ap.add_argument("--out", default=None, help="results JSON")
+
+
+def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[dict]:
+    """Run every roll-out of ``cfg`` in one process (``cfg.envs`` environments in lockstep) with an
+    ``on_step(slot, env, seed, query, obs, action)`` hook (see :func:`run_lockstep`), and return
+    the episodes as dicts; nothing is written. For diagnostics that need the privileged state of
+    the steps (``benchmarks/inhand_offset.py``, ``benchmarks/grasp_failures.py``)."""
+    from qdp.evaluation.lockstep import run_lockstep
+    from qdp.sim.env import AssemblyEnv
+
+    env0 = AssemblyEnv(furniture=cfg.furniture)
+    spec = env0.furniture
+    env0.close()
+    results = run_lockstep(lambda: AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness),
+                           make_policy_factory(cfg, spec), [s for _, s in cfg.seeds()], n_envs=cfg.envs,
+                           progress=progress, on_step=on_step, setup=_episode_setup(cfg))
+    return [r.as_dict() for r in results]
+
+
 def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation of one row and write its results JSON to ``out``."""
     from qdp.evaluation.video import write_json_atomic
