@@ -135,6 +135,19 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
 
 
 # ------------------------------------------------------------------ episodes
+def _scene(cfg: EvalConfig):
+    """``(furniture name, spec, shape variants or None)`` of an evaluation: the order breakdown runs
+    on square_table, the shape breakdown with every target leg twisted."""
+    from qdp.sim.env import AssemblyEnv
+
+    furniture = "square_table" if cfg.breakdown == "order" else cfg.furniture
+    env0 = AssemblyEnv(furniture=furniture)
+    spec = env0.furniture
+    env0.close()
+    variants = {n: "twisted" for n in spec.targets} if cfg.breakdown == "shape" else None
+    return furniture, spec, variants
+
+
 def _episode_setup(cfg: EvalConfig):
     from qdp.evaluation.lockstep import default_setup
 
@@ -194,11 +207,7 @@ def _worker(args) -> int:
     from qdp.sim.env import AssemblyEnv
 
     cfg = EvalConfig(**cfg_d)
-    furniture = "square_table" if cfg.breakdown == "order" else cfg.furniture
-    env0 = AssemblyEnv(furniture=furniture)
-    spec = env0.furniture
-    env0.close()
-    variants = {n: "twisted" for n in spec.targets} if cfg.breakdown == "shape" else None
+    furniture, spec, variants = _scene(cfg)
     rep_of = dict((sd, rep) for rep, sd in seeds)
     part.parent.mkdir(parents=True, exist_ok=True)
     with open(part, "a") as f:
@@ -285,11 +294,7 @@ def record_videos(cfg: EvalConfig, n: int, out_dir: str | Path, camera: str = "f
     from qdp.evaluation.video import VideoWriter
     from qdp.sim.env import AssemblyEnv
 
-    furniture = "square_table" if cfg.breakdown == "order" else cfg.furniture
-    env0 = AssemblyEnv(furniture=furniture)
-    spec = env0.furniture
-    env0.close()
-    variants = {p: "twisted" for p in spec.targets} if cfg.breakdown == "shape" else None
+    furniture, spec, variants = _scene(cfg)
     out_dir = Path(out_dir)
     paths = []
     kick = _kicker(cfg, spec.base)
@@ -334,12 +339,11 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
     from qdp.evaluation.lockstep import run_lockstep
     from qdp.sim.env import AssemblyEnv
 
-    env0 = AssemblyEnv(furniture=cfg.furniture)
-    spec = env0.furniture
-    env0.close()
-    results = run_lockstep(lambda: AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness),
-                           make_policy_factory(cfg, spec), [s for _, s in cfg.seeds()], n_envs=cfg.envs,
-                           progress=progress, on_step=on_step, setup=_episode_setup(cfg))
+    furniture, spec, variants = _scene(cfg)
+    results = run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),
+                           make_policy_factory(cfg, spec, variants and "twisted"), [s for _, s in cfg.seeds()],
+                           n_envs=cfg.envs, progress=progress, on_step=on_step, setup=_episode_setup(cfg),
+                           before_step=_kicker(cfg, spec.base))
     return [r.as_dict() for r in results]
 
 

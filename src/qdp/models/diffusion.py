@@ -11,6 +11,13 @@ import torch
 SPACINGS = ("leading", "trailing", "linspace")
 
 
+def check_spacing(spacing: str) -> str:
+    """``spacing`` if it is a DDIM timestep spacing, else a ``ValueError`` naming the choices."""
+    if spacing not in SPACINGS:
+        raise ValueError(f"unknown DDIM timestep spacing {spacing!r}; choose one of {list(SPACINGS)}")
+    return spacing
+
+
 def make_schedulers(train_steps: int = 100, prediction_type: str = "epsilon", spacing: str = "leading"):
     """``(DDPM for training, DDIM for sampling)``: squared-cosine schedule, clipped samples.
 
@@ -21,8 +28,7 @@ def make_schedulers(train_steps: int = 100, prediction_type: str = "epsilon", sp
     """
     from diffusers import DDIMScheduler, DDPMScheduler
 
-    if spacing not in SPACINGS:
-        raise ValueError(f"unknown DDIM timestep spacing {spacing!r}; choose one of {list(SPACINGS)}")
+    check_spacing(spacing)
     kw = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
               prediction_type=prediction_type)
     return (DDPMScheduler(**kw, variance_type="fixed_small"),

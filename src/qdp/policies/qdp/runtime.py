@@ -135,10 +135,9 @@ class QdpPolicy:
                                  f"got {inference_steps}")
         self.inference_steps = inference_steps
         if timestep_spacing is not None:
-            from qdp.models.diffusion import SPACINGS
+            from qdp.models.diffusion import check_spacing
 
-            if timestep_spacing not in SPACINGS:
-                raise ValueError(f"unknown DDIM timestep spacing {timestep_spacing!r}; choose one of {list(SPACINGS)}")
+            check_spacing(timestep_spacing)
         self.timestep_spacing = timestep_spacing
         if action_steps is not None:
             most = min(d.cfg.horizon - d.cfg.n_obs_steps + 1 for d in self.decoders.values())
