@@ -77,6 +77,8 @@ def main() -> int:
     ap.add_argument("--within", type=float, default=None, metavar="B",
                     help="only steps whose normalised targets lie within [-B, B] of the encoder's range (on-policy "
                          "states: leave out a lifted tabletop or a fallen leg, far outside the demonstrations)")
+    ap.add_argument("--refine", action="store_true",
+                    help="also measure the estimates after the model-based refinement (qdp.policies.qdp.refine)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     torch.set_num_threads(1)
@@ -112,6 +114,12 @@ def main() -> int:
     env = AssemblyEnv(furniture=spec.name)
     env.reset(seed=0)
     rend = RenderedCloud(env, n_points=enc.cfg.n_points, remove_plane=not enc.cfg.table)
+    refiner = None
+    if a.refine:
+        from qdp.policies.qdp.refine import GeometricRefiner
+
+        refiner = GeometricRefiner(spec, mode)
+    t_refine = []
     out = {"command": "python benchmarks/encoder_accuracy.py " + " ".join(sys.argv[1:]), "store": a.store,
            "held_out_episodes": int(held.sum()), "all_episodes": bool(a.all_episodes), "within": a.within,
            "steps_within": int(inside.sum()), "steps": int(len(inside)), "rotation": mode, "n_points": enc.cfg.n_points, "per_skill": {}}
@@ -127,6 +135,8 @@ def main() -> int:
         for source, n in (("synthetic", a.samples), ("rendered", a.rendered_samples)):
             pick = rng.choice(steps, size=min(n, len(steps)), replace=False)
             errs = {"part_pos_mm": [], "part_rot_deg": [], "contact_pos_mm": []}
+            if refiner is not None:
+                errs.update({"refined_part_pos_mm": [], "refined_part_rot_deg": [], "refined_contact_pos_mm": []})
             for t in pick:
                 w = max(float(arr["gripper_width"][t, 0]), 0.0)
                 if source == "synthetic":
@@ -137,8 +147,19 @@ def main() -> int:
                 ee = ee_state(arr["ee_pos"][t], arr["ee_quat"][t], np.array([w]))
                 est = enc.estimate(torch.from_numpy(np.asarray(pts, np.float32))[None],
                                    torch.as_tensor(ee, dtype=torch.float32)[None], torch.as_tensor(q[t])[None])
-                est = {k: v[0].numpy().astype(np.float64) for k, v in est.items()}
                 tg = queried_targets(spec, q[t], arr["part_poses"][t], arr["contact_poses"][t], mode)
+                if refiner is not None:
+                    t1 = time.perf_counter()
+                    ref, _ = refiner.refine(torch.from_numpy(np.asarray(pts, np.float32))[None],
+                                            torch.as_tensor(arr["ee_pos"][t])[None], torch.as_tensor(arr["ee_quat"][t])[None],
+                                            torch.tensor([w]), torch.as_tensor(q[t])[None], est)
+                    t_refine.append(time.perf_counter() - t1)
+                    ref = {k: v[0].numpy().astype(np.float64) for k, v in ref.items()}
+                    errs["refined_part_pos_mm"].append(1000 * np.linalg.norm(ref["part_pos"] - tg["part_pos"]))
+                    errs["refined_part_rot_deg"].append(rot_error_deg(spec, int(q[t, 1]), ref["part_rot"], tg["part_rot"], mode))
+                    if q[t, 2] >= 0:
+                        errs["refined_contact_pos_mm"].append(1000 * np.linalg.norm(ref["contact_pos"] - tg["contact_pos"]))
+                est = {k: v[0].numpy().astype(np.float64) for k, v in est.items()}
                 errs["part_pos_mm"].append(1000 * np.linalg.norm(est["part_pos"] - tg["part_pos"]))
                 errs["part_rot_deg"].append(rot_error_deg(spec, int(q[t, 1]), est["part_rot"], tg["part_rot"], mode))
                 if q[t, 2] >= 0:
@@ -147,6 +168,8 @@ def main() -> int:
         out["per_skill"][sk] = row
         print(sk, json.dumps(row))
     out["wall_time_s"] = round(time.perf_counter() - t0, 1)
+    if t_refine:
+        out["refine_ms_batch1_median"] = round(1000 * float(np.median(t_refine)), 2)
     env.close()
     if a.out:
         from qdp.evaluation.video import write_json_atomic

@@ -2,6 +2,10 @@
 + encoder + DDIM decoder) at batch 1 and batched across environments, and training throughput
 (samples/s of one optimiser step on a batch of the preset's size) for every preset.
 
+`refine_ms` / `refine_tracked_ms` time the model-based refinement of the estimates (`qdp eval
+--pose-refine icp`) from scratch (a query's first step) and tracked from the previous step's fit;
+`chunk_ms_refined` adds the tracked refinement to the chunk.
+
 `plain_*` fields time the decoder on the plain PyTorch path (nn.Conv1d, FiLM per block and step) in
 the same run, so the gain of our inference shortcuts is a ratio measured on one machine at one time.
 
@@ -70,13 +74,38 @@ def plain_sample(dec, cond):
         Conv1d.im2col = True
 
 
+def scene():
+    """Part poses, the tool pose and opening of a seeded one_leg reset (a real scene for the
+    refinement, whose cost depends on how many points lie near the parts)."""
+    from qdp.sim.env import AssemblyEnv
+
+    env = AssemblyEnv(furniture="square_table")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    r = obs["robot"]
+    return obs["parts"], r["ee_pos"], r["ee_quat"], float(np.asarray(r["gripper_width"]).reshape(-1)[0])
+
+
+def refine_ms(spec, rotation, pts, ee_pos, ee_quat, width, q, est, reps) -> tuple[float, float]:
+    """Median ms of the model-based refinement (qdp.policies.qdp.refine) from scratch and
+    tracked from the previous step's fit (what the runtime does after a query's first step)."""
+    from qdp.policies.qdp.refine import GeometricRefiner
+
+    ref = GeometricRefiner(spec, rotation)
+    B = pts.shape[0]
+    args = (pts, torch.as_tensor(ee_pos).expand(B, 3), torch.as_tensor(ee_quat).expand(B, 4), torch.full((B,), width), q, est)
+    _, info = ref.refine(*args)
+    return _median_ms(lambda: ref.refine(*args), reps), _median_ms(lambda: ref.refine(*args, prior=info), reps)
+
+
 def inference(preset: str, batches: list[int], reps: int, steps_list: list[int] = ()) -> dict:
     from qdp.perception.synthetic import SyntheticCloud
+    from qdp.policies.qdp.states import queried_targets
 
     p, spec, enc, dec = build(preset)
     sc = SyntheticCloud(spec, n_points=p.encoder.n_points)
     rng = np.random.default_rng(0)
-    poses = np.tile(np.array([0.5, 0.0, 0.05, 1, 0, 0, 0.0]), (spec.n_parts, 1))
+    poses, ee_pos, ee_quat, width = scene()
     out = {"n_points": p.encoder.n_points, "inference_steps": p.decoder.inference_steps, "batches": {}}
     for B in batches:
         q = torch.tensor([[2, 1, 0]] * B)
@@ -84,7 +113,7 @@ def inference(preset: str, batches: list[int], reps: int, steps_list: list[int] 
         cond = torch.zeros(B, p.decoder.n_obs_steps, dec.cond_dim)
 
         def compose():
-            return np.stack([sc.compose(poses, [0.5, 0, 0.2], [0, 1, 0, 0], 0.04, rng=rng).points for _ in range(B)])
+            return np.stack([sc.compose(poses, ee_pos, ee_quat, width, rng=rng).points for _ in range(B)])
 
         pts = torch.from_numpy(compose())
         t_cloud = _median_ms(compose, reps)
@@ -93,11 +122,24 @@ def inference(preset: str, batches: list[int], reps: int, steps_list: list[int] 
             t_dec = _median_ms(lambda: dec.sample(cond), reps)
             by_steps = {k: _median_ms(lambda: dec.sample(cond, steps=k), reps) for k in steps_list}
             t_plain = _median_ms(lambda: plain_sample(dec, cond), reps)
+        # the refinement starts from estimates 4 mm off the true insert states
+        tg = queried_targets(spec, q.numpy(), np.repeat(poses[None], B, 0), np.zeros((B, spec.n_contacts, 7)),
+                             p.encoder.rotation)
+        from qdp.assembly.transforms import quat_to_mat
+
+        top = poses[spec.part_id("tabletop")]
+        hole = top[:3] + quat_to_mat(top[3:]) @ spec.contact_mouth(0)
+        est = {"part_pos": torch.tensor(tg["part_pos"] + 0.004, dtype=torch.float32),
+               "part_rot": torch.tensor(tg["part_rot"], dtype=torch.float32),
+               "contact_pos": torch.tensor(np.tile(hole + 0.004, (B, 1)), dtype=torch.float32)}
+        t_ref, t_track = refine_ms(spec, p.encoder.rotation, pts, ee_pos, ee_quat, width, q, est, reps)
         total = t_cloud + t_enc + t_dec
         row = {"cloud_ms": round(t_cloud, 2), "encoder_ms": round(t_enc, 2),
                "decoder_ms": round(t_dec, 2), "chunk_ms": round(total, 2),
                "chunk_ms_per_env": round(total / B, 2),
-               "plain_decoder_ms": round(t_plain, 2), "plain_chunk_ms": round(t_cloud + t_enc + t_plain, 2)}
+               "plain_decoder_ms": round(t_plain, 2), "plain_chunk_ms": round(t_cloud + t_enc + t_plain, 2),
+               "refine_ms": round(t_ref, 2), "refine_tracked_ms": round(t_track, 2),
+               "chunk_ms_refined": round(total + t_track, 2), "chunk_ms_refined_per_env": round((total + t_track) / B, 2)}
         if by_steps:
             row["by_inference_steps"] = {
                 str(k): {"decoder_ms": round(ms, 2), "chunk_ms": round(t_cloud + t_enc + ms, 2),

@@ -47,6 +47,22 @@ def test_hierarchy_runs_the_shipped_checkpoints_for_a_few_steps(one_leg_env):
     assert ep.queries and ep.queries[0].skill == "stabilize"
     assert ep.steps == 24 and ep.outcome == "step_limit" and not ep.success
     assert ep.queries[0].est_error_mm is not None and ep.queries[0].est_error_mm["part_pos"] < 50.0
+    # by default the estimates are refined by fitting the parts' meshes: the tabletop to a millimetre
+    assert low.refiner is not None and ep.queries[0].est_error_mm["part_pos"] < 1.0
+
+
+def test_the_low_level_keeps_part_tracks_within_an_episode_only():
+    spec = get_furniture("one_leg")
+    low = build_low_level("qdp", spec, str(SHIPPED))
+    plain = build_low_level("qdp", spec, str(SHIPPED), pose_refine=None)
+    assert low.tracks_parts and plain.refiner is None and not plain.tracks_parts
+    low.slots[0].fits[1] = ("R", "t")
+    low.reset(seed=1, keep_tracks=True)  # the next skill of the same episode
+    assert low.slots[0].fits == {1: ("R", "t")} and low.slots[0].query is None
+    low.reset(seed=2)  # a new episode
+    assert low.slots[0].fits == {}
+    with pytest.raises(ValueError, match="unknown pose_refine"):
+        build_low_level("qdp", spec, str(SHIPPED), pose_refine="sam")
 
 
 def test_low_level_errors_say_what_to_do(tmp_path):

@@ -454,3 +454,63 @@ def test_a_run_of_an_older_version_resumes_when_new_fields_keep_their_defaults()
     assert with_new_defaults(old, DecoderConfig()) == now
     changed = json.loads(json.dumps(asdict(override(DecoderConfig(), held_offset_std=(0.004, 0.003)))))
     assert with_new_defaults(old, DecoderConfig()) != changed
+
+
+def test_the_runtime_refines_estimates_and_refuses_bad_settings(tiny_policy, one_leg_env):
+    from qdp.evaluation.harness import EvalConfig
+    from qdp.policies.qdp.refine import RefineConfig
+
+    root, _ = tiny_policy
+    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
+    plain = load_qdp("one_leg", dec, root / "encoder", seed=0)
+    refined = load_qdp("one_leg", dec, root / "encoder", seed=0, refine=RefineConfig())
+    obs, _ = one_leg_env.reset(seed=0)
+    q = Query(Skill.GRASP, one_leg_env.furniture.part_id("leg4"), NO_CONTACT)
+    a = refined.act(obs, q)
+    assert a.shape == (10,) and np.isfinite(a).all()
+    e_plain = plain.estimate([obs], [q])[0]
+    e_ref = refined.estimate([obs], [q])[0]
+    true = obs["parts"][q.part, :3]
+    # the tiny encoder is centimetres off; the fit either corrects it or leaves it alone
+    assert np.linalg.norm(e_ref["part_pos"] - true) <= np.linalg.norm(e_plain["part_pos"] - true) + 1e-6
+    with pytest.raises(ValueError, match="QDP-A"):
+        load_qdp("one_leg", dec, None, refine=RefineConfig())
+    with pytest.raises(TypeError, match="RefineConfig"):
+        load_qdp("one_leg", dec, root / "encoder", refine="icp")
+    with pytest.raises(ValueError, match="unknown pose_refine"):
+        EvalConfig(policy="qdp", pose_refine="sam")
+    with pytest.raises(ValueError, match="only for policy qdp"):
+        EvalConfig(policy="qdp-a", pose_refine="icp")
+
+
+def test_with_refined_estimates_the_leg_is_let_go_only_with_its_peg_over_the_hole(tiny_policy, one_leg_env):
+    """Refined estimates are precise enough to ask what the thread needs (the peg end within 2 mm
+    of the hole's axis), and the hold gives way after a while: a leg that caught just outside
+    that must not be held for ever."""
+    from collections import deque
+
+    from qdp.policies.qdp.refine import RefineConfig
+
+    root, _ = tiny_policy
+    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
+    refined = load_qdp("one_leg", dec, root / "encoder", refine=RefineConfig(),
+                       terminal=TerminalConfig(hold_steps_refined=3))
+    plain = load_qdp("one_leg", dec, root / "encoder")
+    hole = np.array([0.55, 0.05, 0.031])
+
+    def est(dx, tilt=0.0):
+        return {"part_pos": hole + [dx, 0.0, 0.05], "part_rot": np.array([tilt, 0.0]), "contact_pos": hole}
+
+    assert refined._at_hole(est(0.0015)) and not refined._at_hole(est(0.003))
+    assert plain._at_hole(est(0.003))  # the encoder alone: the leg's origin within 6 mm
+    assert not refined._at_hole(est(0.0, tilt=0.05))  # tilted 3 degrees: the peg end 2.8 mm off
+    obs, _ = one_leg_env.reset(seed=2)
+    leg = one_leg_env.furniture.part_id("leg4")
+    insert = Query(Skill.INSERT, leg, 1)
+    open_action = np.concatenate([obs["robot"]["ee_pos"], [1, 0, 0, 0, -1, 0], [-1.0]])
+    refined.act(obs, insert)  # begins the query (a new query clears the queue)
+    grips = []
+    for _ in range(5):
+        refined.slots[0].queue = deque([open_action.copy(), open_action.copy()])
+        grips.append(refined.act(obs, insert)[9])  # the leg is on the table, far from the hole
+    assert grips == [1.0, 1.0, 1.0, -1.0, -1.0]

@@ -140,6 +140,7 @@ class VideoObserver:
 def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("one_leg", "square_table"),
              episodes: int = 1, seed: int = 0, randomness: str = "med", robot: str = "panda",
              low_level: str = "qdp", checkpoints: str | None = DEFAULT_CHECKPOINTS, make_client=None,
+             pose_refine: str | None = "icp",
              camera: str = "front", image_size: tuple[int, int] = (240, 320), video: bool = True,
              video_every: int = 4, config: AgentConfig | None = None, progress=None) -> dict:
     """Run the hierarchy on ``tasks`` (``episodes`` each) and write videos and ``summary.json``.
@@ -147,7 +148,8 @@ def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("on
     Args:
         make_client: a function returning a fresh VLM client (default: the offline reasoner).
         low_level: ``qdp``, ``qdp-a``, ``bc``, ``dp3`` or ``expert`` (see
-            :func:`~qdp.agent.hierarchy.build_low_level`); ``checkpoints`` its model folder.
+            :func:`~qdp.agent.hierarchy.build_low_level`); ``checkpoints`` its model folder;
+            ``pose_refine``: ``"icp"`` (QDP's estimates refined by fitting the parts' meshes) or None.
         image_size: ``(H, W)`` of the planner camera (and the video).
         progress: ``progress(str)`` for a line per finished episode.
     Returns the summary (also in ``<out>/summary.json``).
@@ -163,10 +165,11 @@ def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("on
     make_client = make_client or OfflineReasoner
     t0 = time.perf_counter()
     summary = {"low_level": low_level, "checkpoints": checkpoints if low_level != "expert" else None,
+               "pose_refine": pose_refine if low_level == "qdp" else None,
                "randomness": randomness, "robot": robot, "seed": seed, "tasks": {}}
     for task in tasks:
         spec = get_furniture(task)
-        low = build_low_level(low_level, spec, checkpoints, seed=seed)
+        low = build_low_level(low_level, spec, checkpoints, seed=seed, pose_refine=pose_refine)
         env = AssemblyEnv(furniture=task, randomness=randomness, robot=robot, image_size=image_size,
                           max_episode_steps=10**7)
         planner = VlmPlanner(spec, make_client(), config=PlannerConfig(camera=camera))

@@ -37,6 +37,8 @@ class HierarchyEvalConfig:
         episodes, seed: episodes ``seed, seed+1, ...``.
         max_queries, max_steps, max_failures: per-episode budgets (:class:`~qdp.agent.hierarchy.AgentConfig`).
         workers: processes (one environment each).
+        pose_refine: QDP: ``"icp"`` fits the parts' meshes to the cloud from the encoder's
+            estimates (:mod:`qdp.policies.qdp.refine`); None keeps the encoder's estimates.
     """
 
     furniture: str = "square_table"
@@ -52,6 +54,7 @@ class HierarchyEvalConfig:
     max_steps: int = 5000
     max_failures: int = 4
     workers: int = 2
+    pose_refine: str | None = "icp"
 
     def __post_init__(self):
         if self.furniture not in ("square_table", "one_leg"):
@@ -60,6 +63,8 @@ class HierarchyEvalConfig:
             raise ValueError(f"unknown backend {self.backend!r}; choose offline or openai")
         if self.episodes < 1 or self.workers < 1:
             raise ValueError("episodes and workers must be at least 1")
+        if self.pose_refine not in (None, "icp"):
+            raise ValueError(f"unknown pose_refine {self.pose_refine!r}; choose icp or None")
 
     def seeds(self) -> list[int]:
         return [self.seed + k for k in range(self.episodes)]
@@ -88,7 +93,7 @@ def _init_worker(cfg_d: dict) -> None:
     cfg = HierarchyEvalConfig(**cfg_d)
     env = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness, max_episode_steps=10**7)
     spec = env.furniture
-    low = build_low_level(cfg.low_level, spec, cfg.checkpoints, seed=cfg.seed)
+    low = build_low_level(cfg.low_level, spec, cfg.checkpoints, seed=cfg.seed, pose_refine=cfg.pose_refine)
     planner = VlmPlanner(spec, _client(cfg), config=PlannerConfig())
     _AGENT = (env, HierarchicalAgent(planner, low, AgentConfig(max_queries=cfg.max_queries, max_steps=cfg.max_steps,
                                                                    max_failures=cfg.max_failures)))

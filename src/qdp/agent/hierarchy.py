@@ -195,7 +195,10 @@ class HierarchicalAgent:
             if ep.steps >= cfg.max_steps:
                 ep.outcome = "step_limit"
                 break
-            self.low.reset(seed=int(seed) * 1000 + k)  # a new skill: fresh history and queue
+            if k > 0 and getattr(self.low, "tracks_parts", False):  # same episode: keep the parts' tracks
+                self.low.reset(seed=int(seed) * 1000 + k, keep_tracks=True)
+            else:
+                self.low.reset(seed=int(seed) * 1000 + k)  # a new skill: fresh history and queue
             steps, done, unstable = 0, False, False
             budget = min(timeouts[Skill(q.skill)], cfg.max_steps - ep.steps)
             track = cfg.track_every if q.skill in (Skill.GRASP, Skill.INSERT) else 0
@@ -246,7 +249,13 @@ class HierarchicalAgent:
         return ep
 
 
-def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int = 0, device: str = "cpu"):
+DEFAULT_POSE_REFINE = "icp"
+"""The QDP low level refines the encoder's estimates by fitting the parts' meshes
+(:mod:`qdp.policies.qdp.refine`) unless told ``pose_refine=None``."""
+
+
+def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int = 0, device: str = "cpu",
+                    pose_refine: str | None = DEFAULT_POSE_REFINE):
     """The low-level policy ``kind`` for the hierarchy.
 
     Args:
@@ -283,7 +292,14 @@ def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int =
 
     decs = {s: load_model(_need(root / f"decoder_{s.name.lower()}"), "qdp-decoder", device=device) for s in Skill}
     enc = None if kind == "qdp-a" else load_model(_need(root / "encoder"), "qdp-encoder", device=device)
-    return QdpPolicy(spec, decs, enc, seed=seed, device=device)
+    refine = None
+    if kind == "qdp" and pose_refine is not None:
+        if pose_refine != "icp":
+            raise ValueError(f"unknown pose_refine {pose_refine!r}; choose icp or none")
+        from qdp.policies.qdp.refine import RefineConfig
+
+        refine = RefineConfig()
+    return QdpPolicy(spec, decs, enc, seed=seed, device=device, refine=refine)
 
 
 def resolve_checkpoints(path) -> "Path":

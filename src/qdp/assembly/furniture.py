@@ -160,6 +160,14 @@ class FurnitureSpec:
             raise KeyError(f"part {part!r} does not attach to anything in {self.name}")
         return c.pose.copy()
 
+    def contact_mouth(self, j: int) -> np.ndarray:
+        """``(3,)`` position (m, base-part frame) of contact ``j``'s mouth: the hole's centre on
+        the base part's face — where the simulator's contact site, and so every observed and
+        estimated contact position, lies."""
+        c = self.contacts[j]
+        x, _, z = (float(v) for v in c.pose[:3, 3])
+        return np.array([x, self.part(c.part).half_extents[1], z])
+
     @property
     def n_parts(self) -> int:
         return len(self.parts)

@@ -15,7 +15,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      breakdown=args.breakdown, checkpoint_step=args.checkpoint_step,
                      encoder_step=args.encoder_step, action_steps=args.action_steps,
                      inference_steps=args.inference_steps, timestep_spacing=args.timestep_spacing,
-                     hold_until_at_hole=False if args.release_anywhere else None)
+                     hold_until_at_hole=False if args.release_anywhere else None,
+                     pose_refine=None if args.pose_refine == "none" else args.pose_refine)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -35,6 +36,7 @@ def _cmd_eval_hierarchy(args: argparse.Namespace) -> int:
                               backend=args.backend, model=args.model, base_url=args.base_url, episodes=args.episodes,
                               seed=args.seed, max_queries=args.max_queries, max_steps=args.max_steps,
                               max_failures=args.max_failures,
+                              pose_refine=None if args.pose_refine == "none" else args.pose_refine,
                               workers=args.workers)
     out = args.out or f"results/hierarchy/{cfg.low_level}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate_hierarchy(cfg, out, progress=not args.quiet)
@@ -63,6 +65,9 @@ def register(sub) -> None:
     h.add_argument("--workers", type=int, default=2)
     h.add_argument("--out", default=None, help="results JSON (default results/hierarchy/<low>_<furniture>_<rand>.json)")
     h.add_argument("--quiet", action="store_true")
+    h.add_argument("--pose-refine", default="icp", choices=["icp", "none"],
+                   help="qdp: fit the parts' meshes to the cloud from the encoder's estimates (icp, default) "
+                        "or use the encoder's estimates as they are (none, the paper's low level)")
     h.set_defaults(func=_cmd_eval_hierarchy)
 
     e = sub.add_parser("eval", help="evaluate a policy per skill with the paper's protocol (resumable)")
@@ -91,6 +96,9 @@ def register(sub) -> None:
     e.add_argument("--timestep-spacing", default=None, choices=["leading", "trailing", "linspace"],
                    help="QDP: where the DDIM steps lie (default: the decoders', leading); trailing starts "
                         "from the last training step, which few steps need")
+    e.add_argument("--pose-refine", default="none", choices=["none", "icp"],
+                   help="QDP: icp fits the parts' meshes to the cloud from the encoder's estimates "
+                        "(qdp.policies.qdp.refine); none keeps the encoder's estimates (the paper's)")
     e.add_argument("--release-anywhere", action="store_true",
                    help="QDP: let the insert decoder open the gripper anywhere (default: it keeps the leg "
                         "until the leg is estimated at the hole)")

@@ -23,6 +23,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     summary = run_demo(args.out, tasks=tasks, episodes=args.episodes, seed=args.seed, randomness=args.randomness,
                        robot=args.robot, low_level=args.low_level, checkpoints=args.checkpoints,
+                       pose_refine=None if args.pose_refine == "none" else args.pose_refine,
                        make_client=client_factory(args), camera=args.camera, image_size=size,
                        video=not args.no_video, video_every=args.video_every,
                        progress=None if args.quiet else (lambda m: print(m, flush=True)))
@@ -111,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="qdp: encoder + decoders; qdp-a: decoders on true states; expert: the scripted FSM")
     d.add_argument("--checkpoints", default="checkpoints/qdp_cpu_square_table",
                    help="model folder (encoder/, decoder_<skill>/; bc/ or dp3/ for the baselines)")
+    d.add_argument("--pose-refine", default="icp", choices=["icp", "none"],
+                   help="qdp: fit the parts' meshes to the cloud from the encoder's estimates (icp, default) "
+                        "or use the encoder's estimates as they are (none, the paper's low level)")
     d.add_argument("--camera", default="front", help="the planner's camera (also the video's)")
     d.add_argument("--size", default="320x240", help="camera image size WxH (at least 160x120)")
     d.add_argument("--video-every", type=int, default=4, help="render a video frame every N control steps")

@@ -61,6 +61,9 @@ class EvalConfig:
     hold_until_at_hole: bool | None = None
     """QDP: insert keeps the leg until it is estimated at the hole (None: the runtime's default,
     on; False: the decoder may let go anywhere, as before that rule)."""
+    pose_refine: str | None = None
+    """QDP: ``"icp"`` refines the encoder's estimates by fitting the parts' meshes to the cloud
+    (:mod:`qdp.policies.qdp.refine`); None keeps the encoder's estimates."""
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -72,6 +75,10 @@ class EvalConfig:
             raise ValueError(f"policy {self.policy} needs --policy-dir (a folder written by qdp train)")
         if self.rollouts < 1 or self.repetitions < 1:
             raise ValueError("rollouts and repetitions must be at least 1")
+        if self.pose_refine not in (None, "icp"):
+            raise ValueError(f"unknown pose_refine {self.pose_refine!r}; choose icp or leave it unset")
+        if self.pose_refine and self.policy != "qdp":
+            raise ValueError(f"pose_refine refines the encoder's estimates: only for policy qdp, not {self.policy}")
         self.name = self.name or self.policy + (f"-{self.breakdown}" if self.breakdown else "")
         self.label = self.label or LABELS[self.policy] + (f" v/ {self.breakdown}" if self.breakdown else "")
 
@@ -120,6 +127,12 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
     enc_step = cfg.encoder_step if cfg.encoder_step is not None else cfg.checkpoint_step
     enc = None if cfg.policy == "qdp-a" else load_model(_model_dir(cfg, "encoder", enc_step), "qdp-encoder")
 
+    refine = None
+    if cfg.pose_refine == "icp":
+        from qdp.policies.qdp.refine import RefineConfig
+
+        refine = RefineConfig()
+
     def make(n):
         cs = None
         if enc is not None:
@@ -129,7 +142,7 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
             TerminalConfig(hold_until_at_hole=cfg.hold_until_at_hole)
         return QdpPolicy(spec, decs, enc, cloud_source=cs, terminal=terminal, seed=cfg.seed, n_envs=n,
                          action_steps=cfg.action_steps, inference_steps=cfg.inference_steps,
-                         timestep_spacing=cfg.timestep_spacing)
+                         timestep_spacing=cfg.timestep_spacing, refine=refine)
 
     return make
 

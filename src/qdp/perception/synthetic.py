@@ -79,8 +79,10 @@ def triangle_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
 
 
-def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, float]:
-    """``n`` i.i.d. points uniform on the mesh surface (area-weighted); returns them and the area."""
+def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator,
+                   normals: bool = False):
+    """``n`` i.i.d. points uniform on the mesh surface (area-weighted); returns them and the area
+    (and, with ``normals``, the unit normals ``(n, 3)`` of their triangles, in between)."""
     areas = triangle_areas(V, F)
     total = float(areas.sum())
     if not total > 0:
@@ -90,7 +92,11 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generato
     flip = u + v > 1
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     a, b, c = V[F[tri, 0]], V[F[tri, 1]], V[F[tri, 2]]
-    return a + u[:, None] * (b - a) + v[:, None] * (c - a), total
+    pts = a + u[:, None] * (b - a) + v[:, None] * (c - a)
+    if not normals:
+        return pts, total
+    nrm = np.cross(b - a, c - a)
+    return pts, nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12), total
 
 
 def _cache_root() -> Path:
@@ -128,14 +134,8 @@ def _file_tag(path: Path) -> str:
     return hashlib.sha1(f"{path.resolve()}:{st.st_size}:{int(st.st_mtime)}".encode()).hexdigest()[:10]
 
 
-@lru_cache(maxsize=64)
-def canonical_part_points(furniture: str, part: str, variant: str = "nominal",
-                          n: int = CANONICAL_POINTS, seed: int = 0) -> tuple[np.ndarray, float]:
-    """Area-weighted surface sample of a part's mesh in its body frame.
-
-    Returns ``(points (n, 3) float32 m, area m^2)``. The mesh is the FurnitureBench OBJ the
-    simulator renders (for a shape variant, the derived mesh of :mod:`qdp.sim.shapes`).
-    """
+def part_mesh(furniture: str, part: str, variant: str = "nominal") -> Path:
+    """Path of the OBJ mesh of a furniture part (for a shape variant, the derived mesh)."""
     from qdp.sim.scene import leg_body_span
     from qdp.sim.shapes import variant_mesh
 
@@ -144,7 +144,18 @@ def canonical_part_points(furniture: str, part: str, variant: str = "nominal",
     if variant != "nominal" and p.kind != PartKind.LEG:
         raise ValueError(f"shape variants apply to legs; {part!r} is a {p.kind.value}")
     y0, y1 = leg_body_span(spec)
-    mesh = variant_mesh(spec.mesh_dir, p.mesh, variant, y0, y1)
+    return Path(variant_mesh(spec.mesh_dir, p.mesh, variant, y0, y1))
+
+
+@lru_cache(maxsize=64)
+def canonical_part_points(furniture: str, part: str, variant: str = "nominal",
+                          n: int = CANONICAL_POINTS, seed: int = 0) -> tuple[np.ndarray, float]:
+    """Area-weighted surface sample of a part's mesh in its body frame.
+
+    Returns ``(points (n, 3) float32 m, area m^2)``. The mesh is the FurnitureBench OBJ the
+    simulator renders (for a shape variant, the derived mesh of :mod:`qdp.sim.shapes`).
+    """
+    mesh = part_mesh(furniture, part, variant)
     key = f"part_{Path(mesh).stem}_{variant}_{n}_{seed}_{_file_tag(Path(mesh))}_v{_CACHE_VERSION}"
 
     def build():

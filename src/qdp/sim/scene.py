@@ -137,8 +137,9 @@ def _tabletop_xml(spec: FurnitureSpec, i: int, mesh_name: str) -> str:
             f'<geom name="{c.name}_floor" type="box" pos="{x:.6g} {floor_top - floor_half:.6g} {z:.6g}" '
             f'size="{a:.6g} {floor_half:.6g} {a:.6g}" {peg_only}/>'
         )
+        mx, my, mz = spec.contact_mouth(j)
         geoms.append(
-            f'<site name="{c.name}" pos="{x:.6g} {hy:.6g} {z:.6g}" quat="1 0 0 0" size="0.004" '
+            f'<site name="{c.name}" pos="{mx:.6g} {my:.6g} {mz:.6g}" quat="1 0 0 0" size="0.004" '
             f'rgba="1 0 0 1" group="4"/>'
         )
         s_max = th.engage_height + 0.004

@@ -44,6 +44,11 @@ class TerminalConfig:
     often does not fire and the decoder turns the tightened leg until the time-out, which can drag
     the tabletop out of the fixture. A looser height (0.043 m) without the lift-off fired early on
     true states (QDP-A: partly screwed legs), so the thresholds stay where the expert ends.
+    With refined estimates (``QdpPolicy(refine=...)``) "at the hole" means the estimated peg end
+    within ``insert_xy_refined`` of the hole's axis: the thread catches within 2 mm, and a leg
+    let go further off rests in the hole without catching. A leg that has caught can sit just
+    outside that (the thread holds it where it caught), so the hold gives way after
+    ``hold_steps_refined`` steps of the decoder asking to let go.
     """
 
     stabilize_pos: float = 0.010
@@ -54,6 +59,8 @@ class TerminalConfig:
     grasp_xy: float = 0.015
     open_width: float = 0.070
     insert_xy: float = 0.006
+    insert_xy_refined: float = 0.002
+    hold_steps_refined: int = 24
     insert_height: float = 0.056
     insert_clearance: float = 0.045
     screw_height: float = 0.037
@@ -76,8 +83,10 @@ class _Slot:
         self.hist: deque = deque(maxlen=n_obs)
         self.queue: deque = deque()
         self.steps = 0
+        self.held = 0  # steps insert has kept the gripper closed against the decoder
         self.rest_z: float | None = None
         self.last: dict | None = None
+        self.fits: dict = {}  # part id -> (R (3, 3), t (3,)) the refiner last fitted; ("contact", j) -> (3,)
         self.err = np.zeros(2)  # summed part / contact position errors (m), privileged diagnostics
         self.n_err = np.zeros(2)
 
@@ -89,6 +98,9 @@ class QdpPolicy:
         furniture: the task's furniture (spec or name).
         decoders: ``{skill: SkillDecoder}`` (all four for a whole task).
         encoder: the query-centric encoder, or None to condition on the true states (QDP-A).
+        refine: a :class:`~qdp.policies.qdp.refine.RefineConfig` to fit the parts' meshes to the
+            cloud from the encoder's estimates (:class:`~qdp.policies.qdp.refine.GeometricRefiner`),
+            or None for the encoder's estimates as they are (the paper's low level).
         cloud_source: makes the cloud the encoder sees from an observation (default: a
             ``SyntheticCloud`` of the encoder's point count).
         terminal: thresholds of the terminal checks.
@@ -102,7 +114,7 @@ class QdpPolicy:
     def __init__(self, furniture: FurnitureSpec | str, decoders: dict, encoder: QueryCentricEncoder | None = None,
                  cloud_source=None, terminal: TerminalConfig = TerminalConfig(), seed: int = 0, n_envs: int = 1,
                  device: str = "cpu", inference_steps: int | None = None, action_steps: int | None = None,
-                 timestep_spacing: str | None = None):
+                 timestep_spacing: str | None = None, refine=None):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
         self.decoders = {Skill.parse(k): v.eval().to(device) for k, v in decoders.items()}
         if not self.decoders:
@@ -126,6 +138,17 @@ class QdpPolicy:
                 cloud_source = SyntheticCloud(self.spec, n_points=self.encoder.cfg.n_points, table=self.encoder.cfg.table,
                                               seed=seed)
         self.cloud_source = cloud_source
+        self.refiner = None
+        if refine is not None:
+            if self.encoder is None:
+                raise ValueError("refine needs the encoder's estimates: QDP-A (true states) has nothing to refine")
+            from qdp.policies.qdp.refine import GeometricRefiner, RefineConfig
+
+            if not isinstance(refine, RefineConfig):
+                raise TypeError(f"refine must be a RefineConfig or None, got {type(refine).__name__}")
+            self.refiner = GeometricRefiner(self.spec, self.rotation, refine)
+            leg = next(p for p in self.spec.parts if p.kind.value == "leg")
+            self._peg_end = leg.half_extents[1] - leg.bbox_center[1]  # leg frame to its peg's end, m
         self.terminal = terminal
         self.device = torch.device(device)
         if inference_steps is not None:
@@ -153,11 +176,22 @@ class QdpPolicy:
     def uses_true_states(self) -> bool:
         return self.encoder is None
 
-    def reset(self, seed: int | None = None) -> None:
+    @property
+    def tracks_parts(self) -> bool:
+        """The refiner tracks the parts' fitted poses from step to step (and across queries)."""
+        return self.refiner is not None
+
+    def reset(self, seed: int | None = None, keep_tracks: bool = False) -> None:
+        """Forget every environment's query, history and queue. ``keep_tracks``: keep the
+        refiner's fitted part poses (a new skill in the same episode; a new episode must not)."""
         if seed is not None:
             self.seed = seed
         self.gen = torch.Generator().manual_seed(int(self.seed))
+        old = getattr(self, "slots", None)
         self.slots = [_Slot(self.n_obs) for _ in range(self.n_envs)]
+        if keep_tracks and old is not None:
+            for new, prev in zip(self.slots, old):
+                new.fits = prev.fits
 
     def reset_env(self, env: int, seed: int | None = None) -> None:
         """Forget environment ``env``'s query, history and queue (a new episode there)."""
@@ -189,9 +223,10 @@ class QdpPolicy:
             raise ValueError(f"observation of the wrong shape for {self.spec.name}: parts {np.shape(obs['parts'])}, "
                              f"expected ({self.spec.n_parts}, 7); ee_pos (3,), ee_quat (4,), gripper_width (1,)")
 
-    def estimate(self, obs_list: list[dict], queries: list[Query]) -> list[dict]:
+    def estimate(self, obs_list: list[dict], queries: list[Query], envs: list[int] | None = None) -> list[dict]:
         """Queried states per environment: ``part_pos (3,)``, ``part_rot (rot_dim,)``,
-        ``contact_pos (3,)`` and ``ee (10,)`` (numpy)."""
+        ``contact_pos (3,)`` and ``ee (10,)`` (numpy). ``envs``: the environments the observations
+        come from (default none: no refinement is tracked from earlier steps)."""
         ee = np.stack([ee_state(o["robot"]["ee_pos"], o["robot"]["ee_quat"], np.asarray(o["robot"]["gripper_width"]).reshape(1))
                        for o in obs_list])
         qa = np.stack([q.as_array() for q in queries])
@@ -201,10 +236,17 @@ class QdpPolicy:
             est = {k: tg[k] for k in ("part_pos", "part_rot", "contact_pos")}
             est["contact_pos"] = np.where((qa[:, 2] >= 0)[:, None], est["contact_pos"], 0.0)
         else:
-            pts = np.stack([np.asarray(self.cloud_source.cloud(_clip_width(o)).points, dtype=np.float32) for o in obs_list])
-            out = self.encoder.estimate(torch.from_numpy(pts).to(self.device),
-                                        torch.as_tensor(ee, dtype=torch.float32, device=self.device),
+            pts = torch.from_numpy(np.stack([np.asarray(self.cloud_source.cloud(_clip_width(o)).points, dtype=np.float32)
+                                             for o in obs_list])).to(self.device)
+            out = self.encoder.estimate(pts, torch.as_tensor(ee, dtype=torch.float32, device=self.device),
                                         torch.as_tensor(qa, device=self.device))
+            if self.refiner is not None:
+                r = [o["robot"] for o in obs_list]
+                out, info = self.refiner.refine(pts, torch.as_tensor(np.stack([x["ee_pos"] for x in r])),
+                                                torch.as_tensor(np.stack([x["ee_quat"] for x in r])),
+                                                torch.as_tensor(ee[:, 9]), torch.as_tensor(qa), out,
+                                                prior=self._priors(envs, qa))
+                self._keep_fits(envs, qa, info)
             est = {k: v.cpu().numpy().astype(np.float64) for k, v in out.items()}
             est["contact_pos"] = np.where((qa[:, 2] >= 0)[:, None], est["contact_pos"], 0.0)
         return [{"part_pos": est["part_pos"][b], "part_rot": est["part_rot"][b], "contact_pos": est["contact_pos"][b],
@@ -218,6 +260,7 @@ class QdpPolicy:
             slot.hist.clear()
             slot.queue.clear()
             slot.steps = 0
+            slot.held = 0
             slot.rest_z = None
 
     def act_batch(self, obs_list: list[dict], queries: list[Query], envs: list[int] | None = None) -> np.ndarray:
@@ -229,7 +272,7 @@ class QdpPolicy:
             self._check_obs(o)
         for e, q in zip(envs, queries):
             self._begin(self.slots[e], q)
-        ests = self.estimate(obs_list, queries)
+        ests = self.estimate(obs_list, queries, envs)
         if not self.uses_true_states:
             self._diagnose(obs_list, queries, envs, ests)
         due: dict[Skill, list[int]] = {}
@@ -259,13 +302,73 @@ class QdpPolicy:
             s.steps += 1
             if (self.terminal.hold_until_at_hole and Skill(s.query.skill) == Skill.INSERT and out[b, 9] <= 0
                     and not self._at_hole(s.last)):
-                out[b, 9] = 1.0  # keep holding the leg
+                s.held += 1
+                if self.refiner is None or s.held <= self.terminal.hold_steps_refined:
+                    out[b, 9] = 1.0  # keep holding the leg
         return out
 
+    def _priors(self, envs, qa: np.ndarray) -> dict | None:
+        """The refiner's last fits of each query's part and contact base in ``envs``, as its
+        ``prior`` (None when nothing was fitted yet). Fits are kept per part and across queries:
+        the leg tracked through insert starts the screw, where the encoder can be far off."""
+        if envs is None:
+            return None
+        out = {k: [] for k in ("part_R", "part_t", "part_ok", "base_R", "base_t", "base_ok", "contact_pos", "contact_ok")}
+        any_fit = False
+        for e, q in zip(envs, qa):
+            fits = self.slots[e].fits
+            for kind, part in (("part", int(q[1])), ("base", self._base_of(int(q[2])))):
+                f = fits.get(part) if part is not None else None
+                any_fit |= f is not None
+                out[kind + "_R"].append(f[0] if f is not None else torch.eye(3))
+                out[kind + "_t"].append(f[1] if f is not None else torch.zeros(3))
+                out[kind + "_ok"].append(f is not None)
+            h = fits.get(("contact", int(q[2])))
+            out["contact_pos"].append(h if h is not None else torch.zeros(3))
+            out["contact_ok"].append(h is not None)
+        if not any_fit:
+            return None
+        return {k: torch.tensor(v) if k.endswith("_ok") else torch.stack(v) for k, v in out.items()}
+
+    def _base_of(self, contact: int) -> int | None:
+        return None if contact < 0 else self.spec.part_id(self.spec.contacts[contact].part)
+
+    def _keep_fits(self, envs, qa: np.ndarray, info: dict) -> None:
+        if envs is None:
+            return
+        for b, (e, q) in enumerate(zip(envs, qa)):
+            fits = self.slots[e].fits
+            if info["part_ok"][b]:
+                fits[int(q[1])] = (info["part_R"][b].clone(), info["part_t"][b].clone())
+            base = self._base_of(int(q[2]))
+            if base is not None and info["base_ok"][b]:
+                fits[base] = (info["base_R"][b].clone(), info["base_t"][b].clone())
+                fits[("contact", int(q[2]))] = info["contact_pos"][b].clone()
+
     def _at_hole(self, est: dict) -> bool:
-        """The estimated leg is over the hole and low enough to have caught its thread."""
+        """The estimated leg is over the hole and low enough to have caught its thread.
+
+        With refined (millimetre) estimates the check asks what the thread needs: the estimated
+        peg end within ``insert_xy_refined`` of the hole's axis; otherwise the leg's origin within
+        ``insert_xy`` (the encoder alone is several millimetres off)."""
         d = est["part_pos"] - est["contact_pos"]
+        if self.refiner is not None:
+            end = est["part_pos"] - self._peg_end * self._leg_axis(est["part_rot"])
+            e = end - est["contact_pos"]
+            return bool(np.hypot(e[0], e[1]) <= self.terminal.insert_xy_refined and d[2] <= self.terminal.insert_height)
         return bool(np.hypot(d[0], d[1]) <= self.terminal.insert_xy and d[2] <= self.terminal.insert_height)
+
+    def _leg_axis(self, rot: np.ndarray) -> np.ndarray:
+        """The leg's long (*y*) axis in the world from its rotation features."""
+        if self.rotation == "quat":
+            return quat_to_mat(rot)[:, 1]
+        v = np.array([rot[0], rot[1], 0.0])
+        th = np.linalg.norm(v)
+        if th < 1e-12:
+            return np.array([0.0, 0.0, 1.0])
+        k = v / th
+        z = np.array([0.0, 0.0, 1.0])
+        return z * np.cos(th) + np.cross(k, z) * np.sin(th) + k * np.dot(k, z) * (1 - np.cos(th))
 
     def _diagnose(self, obs_list, queries, envs, ests) -> None:
         """Accumulate estimation errors against the simulator's true states, when the observation

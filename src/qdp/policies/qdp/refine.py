@@ -1,0 +1,298 @@
+"""Model-based refinement of the encoder's estimates (our addition to the paper's low level).
+
+The query-centric encoder places a part to a few millimetres (a max-pooled feature of a
+1024-point scene cloud cannot do much better), while a leg's peg has about 1.5 mm of clearance
+in its hole. The parts' shapes are known — they are the furniture's meshes the simulator and the
+synthetic clouds use — so :class:`GeometricRefiner` fits them to the cloud, starting from the
+encoder's estimate, with the trimmed ICP of :mod:`qdp.perception.registration`:
+
+* **the queried part**: its surface is fitted from the encoder's pose; a leg's turn about its own
+  axis is not estimated by the encoder (the rotation-invariant form drops it), so the fit starts
+  from several turns and keeps the one that explains the most points;
+* **the contact point**: its base part (the tabletop) is fitted from headings all around, placed
+  so the queried hole sits at the encoder's contact estimate; the refined contact is the one of
+  the base part's symmetric copies of the hole nearest that estimate.
+
+The robot's own points (hand and fingers at the known tool pose and opening) are never matched:
+fingers press on a held leg's faces and would otherwise pull the fit. A fit that moves farther
+than ``max_shift`` from the encoder's estimate, or explains too few points, is rejected and the
+encoder's estimate kept. Assumes the nominal part shapes (a part of another shape is fitted with
+the nominal mesh).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from qdp.assembly.furniture import FurnitureSpec, PartKind
+from qdp.assembly.transforms import mat_to_quat, quat_to_mat
+from qdp.perception.registration import DEFAULT_RADII, SurfaceGrid, icp_grid, rot_about
+from qdp.policies.qdp.states import folded_heading, leg_swing
+
+_RX90 = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # body y -> world z
+_Z = torch.tensor([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Settings of :class:`GeometricRefiner` (m, counts).
+
+    voxel / margin: the surface grids' voxel size and reach. radii: ICP trimming radius of each
+    iteration. self_filter: scene points this close to the hand's or fingers' surface are not
+    matched. crop: scene points farther than the part's radius plus this from the estimate are
+    not matched. leg_twists: initial turns of a leg about its axis (over its quarter-turn
+    symmetry). base_headings: initial headings of a contact's base part (all around).
+    max_shift: a refined position farther than this from the encoder's (and from the pose
+    tracked from the previous step, when there is one) keeps the encoder's.
+    min_inliers: a fit explaining fewer scene points keeps the encoder's estimate.
+    parts / contacts: refine the queried part / the contact point.
+    """
+
+    voxel: float = 0.001
+    margin: float = 0.012
+    radii: tuple[float, ...] = DEFAULT_RADII
+    self_filter: float = 0.0025
+    base_filter: float = 0.0
+    crop: float = 0.02
+    leg_twists: int = 4
+    base_headings: int = 36
+    max_shift: float = 0.02
+    min_inliers: int = 20
+    parts: bool = True
+    contacts: bool = True
+    skills: tuple[str, ...] = field(default=("stabilize", "grasp", "insert", "screw"))
+
+
+@lru_cache(maxsize=32)
+def part_grid(furniture: str, part: str, voxel: float, margin: float) -> SurfaceGrid:
+    """The surface grid of a furniture part's nominal mesh (built once, cached on disk)."""
+    from qdp.perception.synthetic import CANONICAL_POINTS, _cached, _file_tag, load_obj, part_mesh, sample_surface
+
+    mesh = part_mesh(furniture, part)
+
+    def build():
+        V, F = load_obj(mesh)
+        pts, nrm, _ = sample_surface(V, F, CANONICAL_POINTS, np.random.default_rng(1), normals=True)
+        return SurfaceGrid.build(pts, voxel, margin, normals=nrm).state_dict()
+
+    key = f"grid_{mesh.stem}_{voxel:.5f}_{margin:.4f}_{_file_tag(mesh)}_v2"
+    return SurfaceGrid.from_state_dict(_cached(key, build))
+
+
+@lru_cache(maxsize=4)
+def gripper_grids(robot: str, voxel: float, margin: float) -> tuple[SurfaceGrid, SurfaceGrid, SurfaceGrid, np.ndarray, np.ndarray]:
+    """Surface grids of the hand and the two closed fingers in the tool frame, and the fingers'
+    opening axes."""
+    from qdp.perception.synthetic import _cached, gripper_geometry
+
+    import hashlib
+
+    geo = gripper_geometry(robot)
+    grids = []
+    for name in ("hand", "left", "right"):
+        pts = getattr(geo, name)
+        tag = hashlib.sha1(np.ascontiguousarray(pts).tobytes()).hexdigest()[:10]
+        key = f"grid_{robot}_{name}_{voxel:.5f}_{margin:.4f}_{tag}_v1"
+        grids.append(SurfaceGrid.from_state_dict(_cached(key, lambda p=pts: SurfaceGrid.build(p, voxel, margin).state_dict())))
+    return grids[0], grids[1], grids[2], geo.left_axis, geo.right_axis
+
+
+def _rz(angle: torch.Tensor) -> torch.Tensor:
+    return rot_about(_Z.expand(angle.shape + (3,)), angle)
+
+
+class GeometricRefiner:
+    """Refines :meth:`QueryCentricEncoder.estimate` outputs by fitting the parts' meshes.
+
+    Args:
+        spec: the furniture (its meshes and contact poses).
+        rotation: the estimates' rotation form (``rotinv`` or ``quat``).
+        cfg: :class:`RefineConfig`.
+        robot: whose hand is removed from the cloud before fitting.
+    """
+
+    def __init__(self, spec: FurnitureSpec, rotation: str = "rotinv", cfg: RefineConfig = RefineConfig(),
+                 robot: str = "panda"):
+        from qdp.assembly.skills import Skill
+
+        self.spec, self.rotation, self.cfg = spec, rotation, cfg
+        self.skills = {int(Skill.parse(s)) for s in cfg.skills}
+        self.grids = [part_grid(spec.name, p.name, cfg.voxel, cfg.margin) for p in spec.parts]
+        self.radius = [float(torch.tensor(np.asarray(_canon(spec, p.name))).norm(dim=-1).max()) for p in spec.parts]
+        self.hand, self.left, self.right, self.left_axis, self.right_axis = gripper_grids(robot, cfg.voxel, cfg.margin)
+        base = {c.part for c in spec.contacts}
+        self.contact_base = [spec.part_id(c.part) for c in spec.contacts]
+        self.contact_local = torch.tensor(np.stack([spec.contact_mouth(j) for j in range(spec.n_contacts)]), dtype=torch.float32)
+        self._base_sym = {spec.part_id(b): spec.parts[spec.part_id(b)].symmetry for b in base}
+
+    # ---------------------------------------------------------------- helpers
+    def robot_mask(self, points: torch.Tensor, ee_pos: torch.Tensor, ee_quat: torch.Tensor,
+                   width: torch.Tensor) -> torch.Tensor:
+        """``(B, N)`` True for points farther than ``self_filter`` from the hand and fingers."""
+        Re = torch.as_tensor(quat_to_mat(ee_quat.double().cpu().numpy()), dtype=torch.float32, device=points.device)
+        local = (points - ee_pos[:, None].float()) @ Re  # tool frame
+        keep = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
+        r2 = self.cfg.self_filter ** 2
+        w = width.float().clamp_min(0)[:, None, None]
+        for grid, shift in ((self.hand, None), (self.left, self.left_axis), (self.right, self.right_axis)):
+            x = local if shift is None else local - 0.5 * w * torch.as_tensor(shift, dtype=torch.float32, device=points.device)
+            near, _, ok = grid.lookup(x)
+            keep &= ~(ok & ((x - near).square().sum(-1) <= r2))
+        return keep
+
+    def _initial_rotations(self, part: int, rot: torch.Tensor) -> torch.Tensor:
+        """``rot (B, rot_dim)`` estimate -> ``(B, H, 3, 3)`` initial body-to-world rotations."""
+        p = self.spec.parts[part]
+        B = rot.shape[0]
+        if self.rotation == "quat":
+            R = torch.as_tensor(quat_to_mat(rot.double().cpu().numpy()), dtype=torch.float32)
+            base = R
+        elif p.kind == PartKind.TABLETOP:
+            psi = torch.atan2(rot[:, 1], rot[:, 0]).float() / p.symmetry
+            base = _rz(psi) @ _RX90
+        else:
+            rv = torch.cat([rot[:, :2].float(), torch.zeros(B, 1)], -1)
+            ang = rv.norm(dim=-1)
+            S = rot_about(torch.where(ang[:, None] > 1e-9, rv, _Z.expand(B, 3)), ang)
+            base = S @ _RX90
+        if p.kind != PartKind.LEG or self.cfg.leg_twists <= 1:
+            return base[:, None]
+        phis = torch.arange(self.cfg.leg_twists, dtype=torch.float32) * (2 * np.pi / p.symmetry / self.cfg.leg_twists)
+        twist = rot_about(torch.tensor([0.0, 1.0, 0.0]).expand(len(phis), 3), phis)  # about the body y axis
+        return base[:, None] @ twist[None]
+
+    def _features(self, part: int, R: np.ndarray) -> np.ndarray:
+        """``(B, 3, 3)`` -> rotation features ``(B, rot_dim)`` in the estimates' form."""
+        if self.rotation == "quat":
+            return np.stack([mat_to_quat(r) for r in R])
+        if self.spec.parts[part].kind == PartKind.TABLETOP:
+            return folded_heading(R, self.spec.parts[part].symmetry)
+        return leg_swing(R)
+
+    # ----------------------------------------------------------------- refine
+    @torch.no_grad()
+    def refine(self, points: torch.Tensor, ee_pos: torch.Tensor, ee_quat: torch.Tensor, width: torch.Tensor,
+               query: torch.Tensor, est: dict[str, torch.Tensor],
+               prior: dict[str, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Refine ``est`` (``part_pos (B, 3)``, ``part_rot (B, r)``, ``contact_pos (B, 3)``; m).
+
+        Args:
+            points: ``(B, N, 3)`` world m; ee_pos ``(B, 3)``, ee_quat ``(B, 4)`` wxyz, width ``(B,)`` m;
+                query ``(B, 3)`` long.
+            prior: the poses fitted at the previous control step (``info`` of that call:
+                ``part_R (B, 3, 3)``, ``part_t (B, 3)``, ``part_ok (B,)``, and ``base_*`` likewise),
+                tried as one more start: parts move little between steps, so tracking them holds
+                the fit when the encoder's estimate jumps by more than the fit can pull in;
+                ``contact_pos (B, 3)``, ``contact_ok (B,)``: the hole tracked, which picks the
+                queried hole among the base part's symmetric copies.
+
+        Returns the refined estimates (same keys and shapes) and ``info``: ``part_ok``,
+        ``contact_ok (B,)`` bool (the fit was accepted), ``part_inliers``, ``contact_inliers (B,)``,
+        and the fitted poses ``part_R``, ``part_t``, ``base_R``, ``base_t`` (a ``prior`` for the
+        next step; ``base_ok`` = ``contact_ok``).
+        """
+        cfg = self.cfg
+        pts = points.float().cpu()
+        B = pts.shape[0]
+        q = query.long().cpu()
+        out = {k: v.clone().cpu() for k, v in est.items()}
+        eye = torch.eye(3).expand(B, 3, 3).clone()
+        info = {"part_ok": torch.zeros(B, dtype=torch.bool), "contact_ok": torch.zeros(B, dtype=torch.bool),
+                "part_inliers": torch.zeros(B, dtype=torch.long), "contact_inliers": torch.zeros(B, dtype=torch.long),
+                "part_R": eye.clone(), "part_t": torch.zeros(B, 3), "base_R": eye.clone(), "base_t": torch.zeros(B, 3)}
+        active = torch.tensor([int(s) in self.skills for s in q[:, 0].tolist()])
+        if not active.any():
+            info["base_ok"] = info["contact_ok"]
+            info["contact_pos"] = out["contact_pos"]
+            return out, info
+
+        def tracked(kind, rows):
+            """``(has (b,), R (b, 3, 3), t (b, 3))`` of the previous step's fits of ``rows``."""
+            if prior is None or kind + "_ok" not in prior:
+                return torch.zeros(len(rows), dtype=torch.bool), None, None
+            return prior[kind + "_ok"][rows].bool(), prior[kind + "_R"][rows].float(), prior[kind + "_t"][rows].float()
+
+        def split(rows, has):
+            """Rows with a tracked fit and rows without: the first start from it alone, the
+            others from the encoder's estimate (several starts)."""
+            return [(g, flag) for g, flag in ((rows[has], True), (rows[~has], False)) if len(g)]
+
+        free = self.robot_mask(pts, ee_pos.cpu(), ee_quat.cpu(), width.cpu())
+        if cfg.contacts:
+            has_c = active & (q[:, 2] >= 0)
+            for j in q[has_c, 2].unique().tolist():
+                rows = torch.nonzero(has_c & (q[:, 2] == j))[:, 0]
+                base = self.contact_base[j]
+                hb, Rb, tb = tracked("base", rows)
+                for bs, is_tracked in split(rows, hb):
+                    c = out["contact_pos"][bs].float()
+                    if is_tracked:
+                        R0, t0 = Rb[hb][:, None], tb[hb][:, None]
+                        # the hole tracked (which of the base part's symmetric copies is the queried one)
+                        ht = prior["contact_ok"][bs].bool() if "contact_ok" in prior else torch.zeros(len(bs), dtype=torch.bool)
+                        tp = R0[:, 0] @ self.contact_local[j] + t0[:, 0]
+                        if ht.any():
+                            tp = torch.where(ht[:, None], prior["contact_pos"][bs].float(), tp)
+                        centre = tp
+                    else:
+                        H = max(cfg.base_headings, 1)
+                        psi = torch.arange(H, dtype=torch.float32) * (2 * np.pi / H)
+                        R0 = (_rz(psi) @ _RX90)[None].expand(len(bs), H, 3, 3)
+                        t0 = c[:, None] - R0 @ self.contact_local[j]
+                        tp = centre = c
+                    mask = free[bs] & ((pts[bs] - centre[:, None]).norm(dim=-1) <= 2 * self.radius[base] + cfg.crop)
+                    res = icp_grid(pts[bs], self.grids[base], R0.contiguous(), t0.contiguous(), cfg.radii, mask)
+                    n = self._base_sym[base]
+                    turns = rot_about(torch.tensor([0.0, 1.0, 0.0]).expand(n, 3), torch.arange(n) * (2 * np.pi / n))
+                    cands = res.t[:, None] + torch.einsum("bij,nj->bni", res.R, turns @ self.contact_local[j])
+                    # the queried hole: the copy nearest the tracked hole, else the encoder's estimate
+                    cj = cands[torch.arange(len(bs)), (cands - tp[:, None]).norm(dim=-1).argmin(-1)]
+                    ok = (res.inliers >= cfg.min_inliers) & (((cj - c).norm(dim=-1) <= cfg.max_shift)
+                                                             | ((cj - tp).norm(dim=-1) <= cfg.max_shift))
+                    out["contact_pos"][bs] = torch.where(ok[:, None], cj.to(out["contact_pos"].dtype), out["contact_pos"][bs])
+                    info["contact_ok"][bs], info["contact_inliers"][bs] = ok, res.inliers
+                    info["base_R"][bs], info["base_t"][bs] = res.R, res.t
+                    if cfg.base_filter > 0 and ok.any():
+                        xb = (pts[bs] - res.t[:, None]) @ res.R
+                        near, _, valid = self.grids[base].lookup(xb)
+                        on_base = valid & ((xb - near).square().sum(-1) <= cfg.base_filter ** 2) & ok[:, None]
+                        on_base &= (q[bs, 1] != base)[:, None]
+                        free[bs] &= ~on_base
+        if cfg.parts:
+            for part in q[active, 1].unique().tolist():
+                rows = torch.nonzero(active & (q[:, 1] == part))[:, 0]
+                hp, Rp, tpp = tracked("part", rows)
+                for bs, is_tracked in split(rows, hp):
+                    c = out["part_pos"][bs].float()
+                    R0 = self._initial_rotations(part, out["part_rot"][bs])
+                    t0 = c[:, None].expand(-1, R0.shape[1], 3)
+                    if is_tracked:  # the tracked pose first, then the encoder's starts
+                        # (a screwed leg turns between steps: the encoder's turns cover that)
+                        R0 = torch.cat([Rp[hp][:, None], R0], 1)
+                        t0 = torch.cat([tpp[hp][:, None], t0], 1)
+                    tp = t0[:, 0]
+                    mask = free[bs] & (((pts[bs] - c[:, None]).norm(dim=-1) <= self.radius[part] + cfg.crop)
+                                       | ((pts[bs] - tp[:, None]).norm(dim=-1) <= self.radius[part] + cfg.crop))
+                    # every start runs to the end: a part's few starts are cheap, and scores at the
+                    # first, wide radii favour starts that pull in clutter (the tabletop round a peg)
+                    res = icp_grid(pts[bs], self.grids[part], R0.contiguous(), t0.contiguous(), cfg.radii, mask, keep=0)
+                    ok = (res.inliers >= cfg.min_inliers) & (((res.t - c).norm(dim=-1) <= cfg.max_shift)
+                                                             | ((res.t - tp).norm(dim=-1) <= cfg.max_shift))
+                    feats = torch.as_tensor(self._features(part, res.R.double().numpy()), dtype=out["part_rot"].dtype)
+                    out["part_pos"][bs] = torch.where(ok[:, None], res.t.to(out["part_pos"].dtype), out["part_pos"][bs])
+                    out["part_rot"][bs] = torch.where(ok[:, None], feats, out["part_rot"][bs])
+                    info["part_ok"][bs], info["part_inliers"][bs] = ok, res.inliers
+                    info["part_R"][bs], info["part_t"][bs] = res.R, res.t
+        info["base_ok"] = info["contact_ok"]
+        info["contact_pos"] = out["contact_pos"]
+        return out, info
+
+
+def _canon(spec: FurnitureSpec, part: str) -> np.ndarray:
+    from qdp.perception.synthetic import canonical_part_points
+
+    return canonical_part_points(spec.name, part)[0]
