@@ -31,20 +31,10 @@ import torch
 SKILLS = ["stabilize", "grasp", "insert", "screw"]
 
 
-def swing_axis(r: np.ndarray) -> np.ndarray:
-    """Leg axis (unit, world) from the 2-D swing rotation vector ``(rx, ry)``."""
-    v = np.array([r[0], r[1], 0.0])
-    th = np.linalg.norm(v)
-    if th < 1e-12:
-        return np.array([0.0, 0.0, 1.0])
-    k = v / th
-    z = np.array([0.0, 0.0, 1.0])
-    return z * np.cos(th) + np.cross(k, z) * np.sin(th) + k * np.dot(k, z) * (1 - np.cos(th))
-
-
 def rot_error_deg(spec, part: int, est: np.ndarray, true: np.ndarray, mode: str) -> float:
     from qdp.assembly.furniture import PartKind
     from qdp.assembly.transforms import quat_to_mat, rotation_angle
+    from qdp.policies.qdp.states import swing_axis
 
     if mode == "quat":
         return float(np.degrees(rotation_angle(quat_to_mat(est).T @ quat_to_mat(true))))

@@ -1,10 +1,11 @@
 """Model-based rigid registration: refine a part's pose by fitting its known surface to a cloud.
 
-A trimmed point-to-point ICP (Besl & McKay 1992; trimming as in Chetverikov et al. 2002), batched
-in torch over environments and initial hypotheses. Each iteration matches every scene point to
-the nearest point of the part's surface sample at the current pose, keeps the pairs closer than
-the iteration's trimming radius, and solves the weighted orthogonal Procrustes problem (Kabsch)
-for the rigid update. The radii shrink over the iterations, so the fit first pulls in from a
+A trimmed ICP (Besl & McKay 1992; trimming as in Chetverikov et al. 2002), batched in torch over
+environments and initial hypotheses (:func:`icp_grid`). Each iteration matches every scene point
+to the nearest point of the part's surface at the current pose — one lookup on a
+:class:`SurfaceGrid` —, keeps the pairs closer than the iteration's trimming radius, and solves
+for the rigid update: point-to-plane (Chen & Medioni 1992, the default when the grid has
+normals) or point-to-point (the weighted orthogonal Procrustes problem, Kabsch). The radii shrink over the iterations, so the fit first pulls in from a
 coarse estimate several millimetres off and then ignores the clutter beside the part (the
 gripper's fingers, the tabletop under a leg).
 
@@ -56,65 +57,6 @@ def kabsch(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor) -> tuple[torch
         R = torch.where(empty[:, None, None], torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R), R)
     t = cd - (R @ cs[..., None])[..., 0]
     return R, t
-
-
-def icp(scene: torch.Tensor, model: torch.Tensor, R0: torch.Tensor, t0: torch.Tensor,
-        radii: tuple[float, ...] = DEFAULT_RADII, crop: float | None = None,
-        min_inliers: int = 8) -> IcpResult:
-    """Fit ``model`` (a part's surface sample in its body frame) to ``scene`` from ``H``
-    initial poses each, and keep the best.
-
-    Args:
-        scene: ``(B, N, 3)`` world points.
-        model: ``(K, 3)`` or ``(B, K, 3)`` body-frame surface points.
-        R0: ``(B, H, 3, 3)`` initial body-to-world rotations; t0: ``(B, H, 3)`` positions.
-        radii: trimming radius (m) of each iteration (their number is the iteration count).
-        crop: scene points farther than this (m) from the initial position are never matched
-            (default: the model's extent plus the first radius).
-        min_inliers: fewer matched points than this leave the pose unchanged (nothing to fit).
-
-    Returns the best hypothesis per batch element (most inliers at the last radius, then the
-    smallest rms) as an :class:`IcpResult`.
-    """
-    if scene.dim() != 3 or scene.shape[-1] != 3:
-        raise ValueError(f"scene must be (B, N, 3), got {tuple(scene.shape)}")
-    B, N, _ = scene.shape
-    if R0.shape[:1] != (B,) or R0.shape[-2:] != (3, 3) or t0.shape != R0.shape[:2] + (3,):
-        raise ValueError(f"R0 must be (B, H, 3, 3) and t0 (B, H, 3) with B={B}, got {tuple(R0.shape)}, {tuple(t0.shape)}")
-    if not radii:
-        raise ValueError("icp needs at least one trimming radius")
-    H = R0.shape[1]
-    dt = scene.dtype
-    model = model.to(dt)
-    if model.dim() == 2:
-        model = model[None].expand(B, -1, -1)
-    K = model.shape[1]
-    m = model[:, None].expand(B, H, K, 3).reshape(B * H, K, 3)
-    x = scene[:, None].expand(B, H, N, 3).reshape(B * H, N, 3)
-    R = R0.reshape(B * H, 3, 3).to(dt)
-    t = t0.reshape(B * H, 3).to(dt)
-    if crop is None:
-        crop = float(model.norm(dim=-1).max()) + radii[0]
-    near = (x - t[:, None]).norm(dim=-1) <= crop  # (BH, N)
-    inl = torch.zeros(B * H, dtype=torch.long, device=scene.device)
-    rms = torch.zeros(B * H, dtype=dt, device=scene.device)
-    for r in radii:
-        mw = m @ R.transpose(-1, -2) + t[:, None]  # (BH, K, 3)
-        d2 = torch.cdist(x, mw).square()  # (BH, N, K)
-        dmin, idx = d2.min(-1)
-        w = (near & (dmin <= r * r)).to(dt)
-        src = torch.gather(m, 1, idx[..., None].expand(-1, -1, 3))
-        inl = w.sum(-1).long()
-        rms = ((dmin * w).sum(-1) / w.sum(-1).clamp_min(1)).sqrt()
-        Rn, tn = kabsch(src, x, w)
-        ok = inl >= min_inliers
-        R = torch.where(ok[:, None, None], Rn, R)
-        t = torch.where(ok[:, None], tn, t)
-    inl, rms = inl.view(B, H), rms.view(B, H)
-    score = inl.to(dt) - rms / (radii[-1] + 1e-12) * 1e-3  # inliers first, rms breaks ties
-    best = score.argmax(-1)
-    b = torch.arange(B, device=scene.device)
-    return IcpResult(R.view(B, H, 3, 3)[b, best], t.view(B, H, 3)[b, best], inl[b, best], rms[b, best], best)
 
 
 def rot_about(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -275,7 +217,8 @@ def icp_grid(scene: torch.Tensor, grid: SurfaceGrid, R0: torch.Tensor, t0: torch
              radii: tuple[float, ...] = DEFAULT_RADII, mask: torch.Tensor | None = None,
              min_inliers: int = 8, plane: bool | None = None, damping: float = 1e-3,
              prune_after: int = 2, keep: int = 2) -> IcpResult:
-    """:func:`icp` with the model's nearest points looked up on a :class:`SurfaceGrid`.
+    """Fit a part (its :class:`SurfaceGrid`) to ``scene`` from ``H`` starting poses each and
+    keep the best: most inliers at the last radius, then the smallest rms.
 
     Args:
         scene: ``(B, N, 3)`` world points; mask: ``(B, N)`` bool, points that may be matched
@@ -286,6 +229,9 @@ def icp_grid(scene: torch.Tensor, grid: SurfaceGrid, R0: torch.Tensor, t0: torch
             damping: their Levenberg damping, relative to the normal matrix's mean diagonal.
         prune_after / keep: after this many iterations only the ``keep`` best hypotheses of
             each batch element go on (0 keeps all).
+        min_inliers: fewer matched points than this leave a start's pose unchanged.
+
+    Returns an :class:`IcpResult`.
     """
     if scene.dim() != 3 or scene.shape[-1] != 3:
         raise ValueError(f"scene must be (B, N, 3), got {tuple(scene.shape)}")
@@ -293,7 +239,7 @@ def icp_grid(scene: torch.Tensor, grid: SurfaceGrid, R0: torch.Tensor, t0: torch
     if R0.shape[:1] != (B,) or R0.shape[-2:] != (3, 3) or t0.shape != R0.shape[:2] + (3,):
         raise ValueError(f"R0 must be (B, H, 3, 3) and t0 (B, H, 3) with B={B}, got {tuple(R0.shape)}, {tuple(t0.shape)}")
     if not radii:
-        raise ValueError("icp needs at least one trimming radius")
+        raise ValueError("icp_grid needs at least one trimming radius")
     plane = grid.normals is not None if plane is None else plane
     if plane and grid.normals is None:
         raise ValueError("point-to-plane ICP needs a SurfaceGrid built with normals")

@@ -25,7 +25,7 @@ from qdp.assembly.furniture import FurnitureSpec, get_furniture
 from qdp.assembly.skills import Query, Skill
 from qdp.policies.qdp.decoder import SkillDecoder
 from qdp.policies.qdp.encoder import QueryCentricEncoder
-from qdp.policies.qdp.states import condition_vector, ee_state, folded_heading, queried_targets
+from qdp.policies.qdp.states import condition_vector, ee_state, folded_heading, queried_targets, swing_axis
 from qdp.assembly.transforms import quat_to_mat
 
 
@@ -362,13 +362,7 @@ class QdpPolicy:
         """The leg's long (*y*) axis in the world from its rotation features."""
         if self.rotation == "quat":
             return quat_to_mat(rot)[:, 1]
-        v = np.array([rot[0], rot[1], 0.0])
-        th = np.linalg.norm(v)
-        if th < 1e-12:
-            return np.array([0.0, 0.0, 1.0])
-        k = v / th
-        z = np.array([0.0, 0.0, 1.0])
-        return z * np.cos(th) + np.cross(k, z) * np.sin(th) + k * np.dot(k, z) * (1 - np.cos(th))
+        return swing_axis(rot)
 
     def _diagnose(self, obs_list, queries, envs, ests) -> None:
         """Accumulate estimation errors against the simulator's true states, when the observation

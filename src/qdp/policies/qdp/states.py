@@ -54,6 +54,18 @@ def leg_swing(R: np.ndarray) -> np.ndarray:
     return np.stack([-a[..., 1] * k, a[..., 0] * k], axis=-1)
 
 
+def swing_axis(r: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`leg_swing` for the axis: ``(2,)`` swing rotation vector ``(rx, ry)`` ->
+    the leg's unit axis ``(3,)`` in the world (Rodrigues' formula applied to world up)."""
+    v = np.array([r[0], r[1], 0.0])
+    th = np.linalg.norm(v)
+    z = np.array([0.0, 0.0, 1.0])
+    if th < 1e-12:
+        return z
+    k = v / th
+    return z * np.cos(th) + np.cross(k, z) * np.sin(th) + k * np.dot(k, z) * (1 - np.cos(th))
+
+
 def folded_heading(R: np.ndarray, symmetry: np.ndarray | int) -> np.ndarray:
     """``(..., 3, 3)`` -> ``(..., 2)``: ``(cos n psi, sin n psi)`` of the heading ``psi`` of the
     part's *x* axis in the world plane, ``n`` the order of its symmetry."""
