@@ -2,6 +2,7 @@
 + encoder + DDIM decoder) at batch 1 and batched across environments, and training throughput
 (samples/s of one optimiser step on a batch of the preset's size) for every preset.
 
+`jit_*` fields time the decoder traced and frozen by TorchScript (`qdp eval --jit`).
 `refine_ms` / `refine_tracked_ms` time the model-based refinement of the estimates (`qdp eval
 --pose-refine icp`) from scratch (a query's first step) and tracked from the previous step's fit;
 `chunk_ms_refined` adds the tracked refinement to the chunk.
@@ -122,6 +123,9 @@ def inference(preset: str, batches: list[int], reps: int, steps_list: list[int] 
             t_dec = _median_ms(lambda: dec.sample(cond), reps)
             by_steps = {k: _median_ms(lambda: dec.sample(cond, steps=k), reps) for k in steps_list}
             t_plain = _median_ms(lambda: plain_sample(dec, cond), reps)
+            dec.use_jit(True)
+            t_jit = _median_ms(lambda: dec.sample(cond), reps)
+            dec.use_jit(False)
         # the refinement starts from estimates 4 mm off the true insert states
         tg = queried_targets(spec, q.numpy(), np.repeat(poses[None], B, 0), np.zeros((B, spec.n_contacts, 7)),
                              p.encoder.rotation)
@@ -138,6 +142,8 @@ def inference(preset: str, batches: list[int], reps: int, steps_list: list[int] 
                "decoder_ms": round(t_dec, 2), "chunk_ms": round(total, 2),
                "chunk_ms_per_env": round(total / B, 2),
                "plain_decoder_ms": round(t_plain, 2), "plain_chunk_ms": round(t_cloud + t_enc + t_plain, 2),
+               "jit_decoder_ms": round(t_jit, 2), "jit_chunk_ms": round(t_cloud + t_enc + t_jit, 2),
+               "jit_chunk_ms_per_env": round((t_cloud + t_enc + t_jit) / B, 2),
                "refine_ms": round(t_ref, 2), "refine_tracked_ms": round(t_track, 2),
                "chunk_ms_refined": round(total + t_track, 2), "chunk_ms_refined_per_env": round((total + t_track) / B, 2)}
         if by_steps:

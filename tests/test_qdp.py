@@ -514,3 +514,18 @@ def test_with_refined_estimates_the_leg_is_let_go_only_with_its_peg_over_the_hol
         refined.slots[0].queue = deque([open_action.copy(), open_action.copy()])
         grips.append(refined.act(obs, insert)[9])  # the leg is on the table, far from the hole
     assert grips == [1.0, 1.0, 1.0, -1.0, -1.0]
+
+
+def test_traced_decoders_sample_what_the_eager_ones_do(tiny_policy):
+    """``QdpPolicy(jit=True)`` / ``qdp eval --jit``: the U-Net traced and frozen by TorchScript, one
+    trace per batch size, gives the eager network's chunks up to float rounding."""
+    root, _ = tiny_policy
+    dec = load_model(root / "decoder_insert")
+    for B in (1, 3):
+        cond = torch.randn(B, dec.cfg.n_obs_steps, dec.cond_dim)
+        eager = dec.use_jit(False).sample(cond, generator=torch.Generator().manual_seed(0))
+        traced = dec.use_jit(True).sample(cond, generator=torch.Generator().manual_seed(0))
+        assert traced.shape == eager.shape and torch.allclose(traced, eager, atol=1e-4)
+        traces = list(dec._traced._traced.values())
+        assert len(traces) == 1 and isinstance(traces[0], torch.jit.ScriptModule)  # traced, not the eager fallback
+    dec.use_jit(False)

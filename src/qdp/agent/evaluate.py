@@ -212,7 +212,10 @@ def markdown_table(results: list[dict]) -> str:
             v = r["per_skill"][s]
             sk.append("—" if not v["attempts"] else f"{v['success_rate']:.2f} ({v['successes']}/{v['attempts']})")
         outc = ", ".join(f"{k} {v}" for k, v in r["outcomes"].items() if v)
-        lines.append("| " + " | ".join([LOW_LEVEL_LABELS.get(c["low_level"], c["low_level"]), *legs, *sk,
+        label = LOW_LEVEL_LABELS.get(c["low_level"], c["low_level"])
+        if c["low_level"] == "qdp":  # older results were made before the refinement existed: without it
+            label += ", refined estimates" if c.get("pose_refine") else ", encoder's estimates"
+        lines.append("| " + " | ".join([label, *legs, *sk,
                                         f"{r['steps_per_episode']['median']:.0f}", outc]) + " |")
     c0 = results[0]["config"]
     lines.append("")

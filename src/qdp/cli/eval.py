@@ -16,7 +16,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      encoder_step=args.encoder_step, action_steps=args.action_steps,
                      inference_steps=args.inference_steps, timestep_spacing=args.timestep_spacing,
                      hold_until_at_hole=False if args.release_anywhere else None,
-                     pose_refine=None if args.pose_refine == "none" else args.pose_refine)
+                     pose_refine=None if args.pose_refine == "none" else args.pose_refine,
+                     jit=True if args.jit else None)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -99,6 +100,8 @@ def register(sub) -> None:
     e.add_argument("--pose-refine", default="none", choices=["none", "icp"],
                    help="QDP: icp fits the parts' meshes to the cloud from the encoder's estimates "
                         "(qdp.policies.qdp.refine); none keeps the encoder's estimates (the paper's)")
+    e.add_argument("--jit", action="store_true",
+                   help="QDP: sample with the decoders' U-Nets traced and frozen by TorchScript (faster on a CPU)")
     e.add_argument("--release-anywhere", action="store_true",
                    help="QDP: let the insert decoder open the gripper anywhere (default: it keeps the leg "
                         "until the leg is estimated at the hole)")

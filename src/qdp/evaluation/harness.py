@@ -61,6 +61,8 @@ class EvalConfig:
     hold_until_at_hole: bool | None = None
     """QDP: insert keeps the leg until it is estimated at the hole (None: the runtime's default,
     on; False: the decoder may let go anywhere, as before that rule)."""
+    jit: bool | None = None
+    """QDP and QDP-A: sample with TorchScript-traced decoders (None/False: eager)."""
     pose_refine: str | None = None
     """QDP: ``"icp"`` refines the encoder's estimates by fitting the parts' meshes to the cloud
     (:mod:`qdp.policies.qdp.refine`); None keeps the encoder's estimates."""
@@ -142,7 +144,7 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
             TerminalConfig(hold_until_at_hole=cfg.hold_until_at_hole)
         return QdpPolicy(spec, decs, enc, cloud_source=cs, terminal=terminal, seed=cfg.seed, n_envs=n,
                          action_steps=cfg.action_steps, inference_steps=cfg.inference_steps,
-                         timestep_spacing=cfg.timestep_spacing, refine=refine)
+                         timestep_spacing=cfg.timestep_spacing, refine=refine, jit=bool(cfg.jit))
 
     return make
 

@@ -104,6 +104,16 @@ class SkillDecoder(nn.Module):
         noise[3 + r:6 + r] = cfg.cond_noise_pos
         self.register_buffer("cond_noise", noise, persistent=False)
 
+    _traced = None
+
+    def use_jit(self, on: bool = True) -> "SkillDecoder":
+        """Sample with the U-Net traced and frozen by TorchScript (:class:`~qdp.models.diffusion.TracedUnet`,
+        traced once per batch size on first use); off: the eager network. Inference only."""
+        from qdp.models.diffusion import TracedUnet
+
+        self._traced = TracedUnet(self.net) if on else None
+        return self
+
     def export_meta(self) -> dict:
         return {"config": asdict(self.cfg), "skill": self.skill,
                 "normalizers": {k: v.state_dict() for k, v in self.normalizers.items()}}
@@ -150,7 +160,8 @@ class SkillDecoder(nn.Module):
             self._samplers[spacing] = make_schedulers(self.cfg.train_steps, "epsilon", spacing)[1]
         g = self._global_cond(features(self.cfg, cond)[0])
         x = ddim_sample_unet(self.net, g, (cond.shape[0], self.cfg.horizon, ACTION_DIM),
-                             self._samplers[spacing], steps or self.cfg.inference_steps, cond, generator)
+                             self._samplers[spacing], steps or self.cfg.inference_steps, cond, generator,
+                             run=self._traced)
         a = self.normalizers["action"].unnormalize(x)
         if self.cfg.relative:
             r = rot_dim(self.cfg.rotation)

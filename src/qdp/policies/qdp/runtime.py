@@ -101,6 +101,8 @@ class QdpPolicy:
         refine: a :class:`~qdp.policies.qdp.refine.RefineConfig` to fit the parts' meshes to the
             cloud from the encoder's estimates (:class:`~qdp.policies.qdp.refine.GeometricRefiner`),
             or None for the encoder's estimates as they are (the paper's low level).
+        jit: sample with the decoders' U-Nets traced and frozen by TorchScript (faster at small
+            batches on a CPU; the same outputs up to float rounding).
         cloud_source: makes the cloud the encoder sees from an observation (default: a
             ``SyntheticCloud`` of the encoder's point count).
         terminal: thresholds of the terminal checks.
@@ -114,9 +116,12 @@ class QdpPolicy:
     def __init__(self, furniture: FurnitureSpec | str, decoders: dict, encoder: QueryCentricEncoder | None = None,
                  cloud_source=None, terminal: TerminalConfig = TerminalConfig(), seed: int = 0, n_envs: int = 1,
                  device: str = "cpu", inference_steps: int | None = None, action_steps: int | None = None,
-                 timestep_spacing: str | None = None, refine=None):
+                 timestep_spacing: str | None = None, refine=None, jit: bool = False):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
         self.decoders = {Skill.parse(k): v.eval().to(device) for k, v in decoders.items()}
+        if jit:
+            for d in self.decoders.values():
+                d.use_jit(True)
         if not self.decoders:
             raise ValueError("QdpPolicy needs at least one skill decoder")
         rots = {d.cfg.rotation for d in self.decoders.values()}
