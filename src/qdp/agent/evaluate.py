@@ -63,8 +63,9 @@ class HierarchyEvalConfig:
             raise ValueError(f"unknown backend {self.backend!r}; choose offline or openai")
         if self.episodes < 1 or self.workers < 1:
             raise ValueError("episodes and workers must be at least 1")
-        if self.pose_refine not in (None, "icp"):
-            raise ValueError(f"unknown pose_refine {self.pose_refine!r}; choose icp or None")
+        from qdp.policies.qdp.refine import refine_config
+
+        refine_config(self.pose_refine)
 
     def seeds(self) -> list[int]:
         return [self.seed + k for k in range(self.episodes)]

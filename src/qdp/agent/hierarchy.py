@@ -292,13 +292,9 @@ def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int =
 
     decs = {s: load_model(_need(root / f"decoder_{s.name.lower()}"), "qdp-decoder", device=device) for s in Skill}
     enc = None if kind == "qdp-a" else load_model(_need(root / "encoder"), "qdp-encoder", device=device)
-    refine = None
-    if kind == "qdp" and pose_refine is not None:
-        if pose_refine != "icp":
-            raise ValueError(f"unknown pose_refine {pose_refine!r}; choose icp or none")
-        from qdp.policies.qdp.refine import RefineConfig
+    from qdp.policies.qdp.refine import refine_config
 
-        refine = RefineConfig()
+    refine = refine_config(pose_refine) if kind == "qdp" else None
     return QdpPolicy(spec, decs, enc, seed=seed, device=device, refine=refine)
 
 

@@ -160,6 +160,12 @@ class FurnitureSpec:
             raise KeyError(f"part {part!r} does not attach to anything in {self.name}")
         return c.pose.copy()
 
+    @property
+    def peg_end_offset(self) -> float:
+        """Distance (m) from a leg's frame origin to its peg's end, along the leg's -y axis."""
+        leg = next(p for p in self.parts if p.kind == PartKind.LEG)
+        return leg.half_extents[1] - leg.bbox_center[1]
+
     def contact_mouth(self, j: int) -> np.ndarray:
         """``(3,)`` position (m, base-part frame) of contact ``j``'s mouth: the hole's centre on
         the base part's face — where the simulator's contact site, and so every observed and

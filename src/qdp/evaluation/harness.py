@@ -77,8 +77,9 @@ class EvalConfig:
             raise ValueError(f"policy {self.policy} needs --policy-dir (a folder written by qdp train)")
         if self.rollouts < 1 or self.repetitions < 1:
             raise ValueError("rollouts and repetitions must be at least 1")
-        if self.pose_refine not in (None, "icp"):
-            raise ValueError(f"unknown pose_refine {self.pose_refine!r}; choose icp or leave it unset")
+        from qdp.policies.qdp.refine import refine_config
+
+        refine_config(self.pose_refine)
         if self.pose_refine and self.policy != "qdp":
             raise ValueError(f"pose_refine refines the encoder's estimates: only for policy qdp, not {self.policy}")
         self.name = self.name or self.policy + (f"-{self.breakdown}" if self.breakdown else "")
@@ -129,11 +130,9 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
     enc_step = cfg.encoder_step if cfg.encoder_step is not None else cfg.checkpoint_step
     enc = None if cfg.policy == "qdp-a" else load_model(_model_dir(cfg, "encoder", enc_step), "qdp-encoder")
 
-    refine = None
-    if cfg.pose_refine == "icp":
-        from qdp.policies.qdp.refine import RefineConfig
+    from qdp.policies.qdp.refine import refine_config
 
-        refine = RefineConfig()
+    refine = refine_config(cfg.pose_refine)
 
     def make(n):
         cs = None

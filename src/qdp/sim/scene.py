@@ -163,8 +163,7 @@ def _tabletop_xml(spec: FurnitureSpec, i: int, mesh_name: str) -> str:
 
 def _peg_end_offset(spec: FurnitureSpec) -> float:
     """Distance (m) from a leg's frame origin to its peg end along -y (0.05625 for square_table)."""
-    leg = next(p for p in spec.parts if p.kind == PartKind.LEG)
-    return leg.half_extents[1] - leg.bbox_center[1]
+    return spec.peg_end_offset
 
 
 def leg_body_span(spec: FurnitureSpec) -> tuple[float, float]:

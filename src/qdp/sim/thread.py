@@ -71,8 +71,7 @@ class Threads:
         self._peg_contype = {i: [int(model.geom_contype[g]) for g in gs] for i, gs in self.peg_geoms.items()}
         self._peg_conaff = {i: [int(model.geom_conaffinity[g]) for g in gs] for i, gs in self.peg_geoms.items()}
         th = spec.thread
-        leg = spec.parts[self.legs[0]]
-        self.peg_end = leg.half_extents[1] - leg.bbox_center[1]
+        self.peg_end = spec.peg_end_offset
         self.seat_y = np.array([c.pose[1, 3] for c in spec.contacts])
         self.hole_xz = np.array([[c.pose[0, 3], c.pose[2, 3]] for c in spec.contacts])
         self.capture_radius = th.hole_radius - th.peg_radius + 5e-4

@@ -31,6 +31,7 @@ import torch
 from qdp.assembly.furniture import FurnitureSpec, PartKind
 from qdp.assembly.transforms import mat_to_quat, quat_to_mat
 from qdp.perception.registration import DEFAULT_RADII, SurfaceGrid, icp_grid, rot_about
+from qdp.perception.synthetic import canonical_part_points
 from qdp.policies.qdp.states import folded_heading, leg_swing
 
 _RX90 = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # body y -> world z
@@ -65,6 +66,19 @@ class RefineConfig:
     parts: bool = True
     contacts: bool = True
     skills: tuple[str, ...] = field(default=("stabilize", "grasp", "insert", "screw"))
+
+
+POSE_REFINE = ("icp",)
+
+
+def refine_config(name: str | None) -> RefineConfig | None:
+    """The refinement a ``pose_refine`` setting names (``"icp"``: :class:`RefineConfig`'s
+    defaults; None or ``"none"``: no refinement); anything else is a ``ValueError``."""
+    if name is None or name == "none":
+        return None
+    if name not in POSE_REFINE:
+        raise ValueError(f"unknown pose_refine {name!r}; choose icp or none")
+    return RefineConfig()
 
 
 @lru_cache(maxsize=32)
@@ -122,12 +136,11 @@ class GeometricRefiner:
         self.spec, self.rotation, self.cfg = spec, rotation, cfg
         self.skills = {int(Skill.parse(s)) for s in cfg.skills}
         self.grids = [part_grid(spec.name, p.name, cfg.voxel, cfg.margin) for p in spec.parts]
-        self.radius = [float(torch.tensor(np.asarray(_canon(spec, p.name))).norm(dim=-1).max()) for p in spec.parts]
+        self.radius = [float(np.linalg.norm(canonical_part_points(spec.name, p.name)[0], axis=1).max())
+                       for p in spec.parts]
         self.hand, self.left, self.right, self.left_axis, self.right_axis = gripper_grids(robot, cfg.voxel, cfg.margin)
-        base = {c.part for c in spec.contacts}
         self.contact_base = [spec.part_id(c.part) for c in spec.contacts]
         self.contact_local = torch.tensor(np.stack([spec.contact_mouth(j) for j in range(spec.n_contacts)]), dtype=torch.float32)
-        self._base_sym = {spec.part_id(b): spec.parts[spec.part_id(b)].symmetry for b in base}
 
     # ---------------------------------------------------------------- helpers
     def robot_mask(self, points: torch.Tensor, ee_pos: torch.Tensor, ee_quat: torch.Tensor,
@@ -246,7 +259,7 @@ class GeometricRefiner:
                         tp = centre = c
                     mask = free[bs] & ((pts[bs] - centre[:, None]).norm(dim=-1) <= 2 * self.radius[base] + cfg.crop)
                     res = icp_grid(pts[bs], self.grids[base], R0.contiguous(), t0.contiguous(), cfg.radii, mask)
-                    n = self._base_sym[base]
+                    n = self.spec.parts[base].symmetry
                     turns = rot_about(torch.tensor([0.0, 1.0, 0.0]).expand(n, 3), torch.arange(n) * (2 * np.pi / n))
                     cands = res.t[:, None] + torch.einsum("bij,nj->bni", res.R, turns @ self.contact_local[j])
                     # the queried hole: the copy nearest the tracked hole, else the encoder's estimate
@@ -290,9 +303,3 @@ class GeometricRefiner:
         info["base_ok"] = info["contact_ok"]
         info["contact_pos"] = out["contact_pos"]
         return out, info
-
-
-def _canon(spec: FurnitureSpec, part: str) -> np.ndarray:
-    from qdp.perception.synthetic import canonical_part_points
-
-    return canonical_part_points(spec.name, part)[0]

@@ -152,8 +152,6 @@ class QdpPolicy:
             if not isinstance(refine, RefineConfig):
                 raise TypeError(f"refine must be a RefineConfig or None, got {type(refine).__name__}")
             self.refiner = GeometricRefiner(self.spec, self.rotation, refine)
-            leg = next(p for p in self.spec.parts if p.kind.value == "leg")
-            self._peg_end = leg.half_extents[1] - leg.bbox_center[1]  # leg frame to its peg's end, m
         self.terminal = terminal
         self.device = torch.device(device)
         if inference_steps is not None:
@@ -358,7 +356,7 @@ class QdpPolicy:
         ``insert_xy`` (the encoder alone is several millimetres off)."""
         d = est["part_pos"] - est["contact_pos"]
         if self.refiner is not None:
-            end = est["part_pos"] - self._peg_end * self._leg_axis(est["part_rot"])
+            end = est["part_pos"] - self.spec.peg_end_offset * self._leg_axis(est["part_rot"])
             e = end - est["contact_pos"]
             return bool(np.hypot(e[0], e[1]) <= self.terminal.insert_xy_refined and d[2] <= self.terminal.insert_height)
         return bool(np.hypot(d[0], d[1]) <= self.terminal.insert_xy and d[2] <= self.terminal.insert_height)
