@@ -24,7 +24,19 @@ def _pages() -> list[Path]:
     return [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 
-def _relative_links(page: Path) -> list[tuple[int, str]]:
+def _anchors(page: Path) -> set[str]:
+    """GitHub's anchors for the headings of ``page`` (lower case, punctuation dropped, spaces to hyphens)."""
+    out, in_fence = set(), False
+    for line in page.read_text(encoding="utf-8").splitlines():
+        if FENCE.match(line.strip()):
+            in_fence = not in_fence
+        elif not in_fence and re.match(r"^#{1,6} ", line):
+            text = line.lstrip("#").strip().lower()
+            out.add(re.sub(r"[^\w\- ]", "", text).replace(" ", "-"))
+    return out
+
+
+def _relative_links(page: Path, keep_anchor: bool = False) -> list[tuple[int, str]]:
     """(line number, target) of every relative Markdown link or image outside fenced code and inline code."""
     out, in_fence = [], False
     for n, line in enumerate(page.read_text(encoding="utf-8").splitlines(), 1):
@@ -34,9 +46,11 @@ def _relative_links(page: Path) -> list[tuple[int, str]]:
         if in_fence:
             continue
         for target in LINK.findall(re.sub(r"`[^`]*`", "", line)):
-            if re.match(r"^[a-z][a-z0-9+.-]*:", target) or target.startswith("#"):
-                continue  # http:, https:, mailto: ... and anchors within the page
-            out.append((n, target.split("#", 1)[0]))
+            if re.match(r"^[a-z][a-z0-9+.-]*:", target):
+                continue  # http:, https:, mailto: ...
+            if target.startswith("#") and not keep_anchor:
+                continue  # an anchor within the page
+            out.append((n, target if keep_anchor else target.split("#", 1)[0]))
     return out
 
 
@@ -60,6 +74,17 @@ def test_relative_links_resolve(page: Path):
     broken = [f"{page.relative_to(ROOT)}:{n}: {t}" for n, t in _relative_links(page)
               if not (page.parent / t).resolve().exists()]
     assert not broken, "links to files that do not exist:\n" + "\n".join(broken)
+
+
+@pytest.mark.parametrize("page", _pages(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_anchors_name_headings(page: Path):
+    broken = []
+    for n, target in _relative_links(page, keep_anchor=True):
+        path, _, anchor = target.partition("#")
+        dest = (page.parent / path).resolve() if path else page
+        if anchor and dest.suffix == ".md" and dest.exists() and anchor not in _anchors(dest):
+            broken.append(f"{page.relative_to(ROOT)}:{n}: {target}")
+    assert not broken, "links to headings that do not exist:\n" + "\n".join(broken)
 
 
 def test_docs_index_links_every_page():
