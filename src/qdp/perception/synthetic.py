@@ -7,10 +7,9 @@ is a cloud of its surface inside the scene box.
 
 **Canonical sets.** Each component is sampled once, area-weighted, with ``CANONICAL_POINTS``
 i.i.d. surface points in its own frame (a part in its body frame, the gripper in the tool
-centre frame with the fingers closed, the table in the world frame). Part sets are cached on
-disk under ``$QDP_CACHE/pointcloud`` (default ``~/.cache/qdp``) and in memory; the gripper's
-hand and finger geometry is read once from the simulator's MuJoCo model (the hand and finger
-meshes of ``gymnasium-robotics`` at their poses relative to the TCP site) and cached likewise.
+centre frame with the fingers closed, the table in the world frame): part meshes by
+:mod:`qdp.perception.meshes`, the hand from its data file by :mod:`qdp.perception.hand`, both
+cached on disk under ``$QDP_CACHE/pointcloud`` (default ``~/.cache/qdp``) and in memory.
 
 **Composition.** The ``n_points`` of a cloud are split over the components in proportion to
 their surface areas (the same surface density everywhere, largest-remainder rounding, at
@@ -22,20 +21,15 @@ transforms them and shuffles the point order. Labels follow :mod:`qdp.perception
 
 from __future__ import annotations
 
-import hashlib
-from dataclasses import dataclass
-from functools import lru_cache
-from pathlib import Path
-
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind, get_furniture
 from qdp.assembly.transforms import quat_to_mat
+from qdp.perception.hand import gripper_geometry
+from qdp.perception.meshes import CANONICAL_POINTS, canonical_part_points
 from qdp.perception.types import BACKGROUND_LABEL, PointCloud, robot_label
 
-CANONICAL_POINTS = 32768
 MIN_POINTS_PER_COMPONENT = 16
-_CACHE_VERSION = 1
 
 # Half-width (m) added around FurnitureBench's workspace (parts' centres lie inside it; their
 # bodies, a tabletop's corner for one, reach up to ~0.06 m beyond).
@@ -50,212 +44,6 @@ def scene_box(z_max: float = 0.45, margin: float = SCENE_MARGIN) -> tuple[np.nda
     lo = np.array([WORKSPACE_X[0] - margin, WORKSPACE_Y[0] - margin, -0.01])
     hi = np.array([WORKSPACE_X[1] + margin, WORKSPACE_Y[1] + margin, z_max])
     return lo, hi
-
-
-# ----------------------------------------------------------------------------- meshes
-def load_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices ``(V, 3)`` float64 and triangles ``(F, 3)`` int64 of an OBJ file (polygons are
-    fan-triangulated; texture coordinates and normals ignored)."""
-    verts, faces = [], []
-    with open(path) as f:
-        for line in f:
-            if line.startswith("v "):
-                verts.append(line.split()[1:4])
-            elif line.startswith("f "):
-                ids = [int(t.split("/")[0]) for t in line.split()[1:]]
-                for a in range(1, len(ids) - 1):
-                    faces.append((ids[0], ids[a], ids[a + 1]))
-    if not verts or not faces:
-        raise ValueError(f"{path}: no vertices or faces; expected a triangle mesh in OBJ format")
-    V = np.asarray(verts, dtype=np.float64)
-    F = np.asarray(faces, dtype=np.int64)
-    F = np.where(F > 0, F - 1, F + len(V))  # OBJ is 1-based; negative indices count from the end
-    return V, F
-
-
-def triangle_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """``(F,)`` areas of the triangles (unit of ``V`` squared)."""
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-
-
-def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generator,
-                   normals: bool = False):
-    """``n`` i.i.d. points uniform on the mesh surface (area-weighted); returns them and the area
-    (and, with ``normals``, the unit normals ``(n, 3)`` of their triangles, in between)."""
-    areas = triangle_areas(V, F)
-    total = float(areas.sum())
-    if not total > 0:
-        raise ValueError("mesh has zero surface area; cannot sample points on it")
-    tri = rng.choice(len(F), size=n, p=areas / total)
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    a, b, c = V[F[tri, 0]], V[F[tri, 1]], V[F[tri, 2]]
-    pts = a + u[:, None] * (b - a) + v[:, None] * (c - a)
-    if not normals:
-        return pts, total
-    nrm = np.cross(b - a, c - a)
-    return pts, nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12), total
-
-
-def _cache_root() -> Path:
-    from qdp.sim.shapes import cache_dir
-
-    d = cache_dir() / "pointcloud"
-    d.mkdir(parents=True, exist_ok=True)
-    return d
-
-
-def _cached(key: str, build) -> dict[str, np.ndarray]:
-    """Load ``key``.npz from the cache folder, or build it (a dict of arrays) and store it
-    atomically (written to a temporary name, then renamed)."""
-    import os
-    import tempfile
-
-    path = _cache_root() / f"{key}.npz"
-    if path.is_file():
-        try:
-            with np.load(path) as z:
-                return {k: z[k] for k in z.files}
-        except (OSError, ValueError, KeyError):  # a corrupt cache file is rebuilt
-            pass
-    data = build()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    os.close(fd)
-    with open(tmp, "wb") as f:
-        np.savez(f, **data)
-    os.replace(tmp, path)
-    return data
-
-
-def _file_tag(path: Path) -> str:
-    st = path.stat()
-    return hashlib.sha1(f"{path.resolve()}:{st.st_size}:{int(st.st_mtime)}".encode()).hexdigest()[:10]
-
-
-def part_mesh(furniture: str, part: str, variant: str = "nominal") -> Path:
-    """Path of the OBJ mesh of a furniture part (for a shape variant, the derived mesh)."""
-    from qdp.sim.scene import leg_body_span
-    from qdp.sim.shapes import variant_mesh
-
-    spec = get_furniture(furniture)
-    p = spec.part(part)
-    if variant != "nominal" and p.kind != PartKind.LEG:
-        raise ValueError(f"shape variants apply to legs; {part!r} is a {p.kind.value}")
-    y0, y1 = leg_body_span(spec)
-    return Path(variant_mesh(spec.mesh_dir, p.mesh, variant, y0, y1))
-
-
-@lru_cache(maxsize=64)
-def canonical_part_points(furniture: str, part: str, variant: str = "nominal",
-                          n: int = CANONICAL_POINTS, seed: int = 0) -> tuple[np.ndarray, float]:
-    """Area-weighted surface sample of a part's mesh in its body frame.
-
-    Returns ``(points (n, 3) float32 m, area m^2)``. The mesh is the FurnitureBench OBJ the
-    simulator renders (for a shape variant, the derived mesh of :mod:`qdp.sim.shapes`).
-    """
-    mesh = part_mesh(furniture, part, variant)
-    key = f"part_{Path(mesh).stem}_{variant}_{n}_{seed}_{_file_tag(Path(mesh))}_v{_CACHE_VERSION}"
-
-    def build():
-        V, F = load_obj(Path(mesh))
-        pts, area = sample_surface(V, F, n, np.random.default_rng(seed))
-        return {"points": pts.astype(np.float32), "area": np.array(area)}
-
-    d = _cached(key, build)
-    pts = d["points"]
-    pts.setflags(write=False)
-    return pts, float(d["area"])
-
-
-@dataclass(frozen=True)
-class GripperGeometry:
-    """Canonical gripper points in the tool-centre (TCP site) frame, fingers closed.
-
-    A finger's points at opening ``width`` are ``finger + (width / 2) * axis``.
-    Attributes: ``hand (M, 3)``, ``left (M, 3)``, ``right (M, 3)`` float32 m;
-    ``left_axis``, ``right_axis`` ``(3,)`` unit opening directions; ``areas (3,)`` m^2 of
-    hand, left, right.
-    """
-
-    hand: np.ndarray
-    left: np.ndarray
-    right: np.ndarray
-    left_axis: np.ndarray
-    right_axis: np.ndarray
-    areas: np.ndarray
-
-
-def _mjmesh(model, geom: int) -> tuple[np.ndarray, np.ndarray]:
-    mid = model.geom_dataid[geom]
-    va, vn = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
-    fa, fn = model.mesh_faceadr[mid], model.mesh_facenum[mid]
-    return model.mesh_vert[va:va + vn].astype(np.float64), model.mesh_face[fa:fa + fn].astype(np.int64)
-
-
-@lru_cache(maxsize=4)
-def gripper_geometry(robot: str = "panda", n: int = CANONICAL_POINTS, seed: int = 0) -> GripperGeometry:
-    """Hand and finger surface samples relative to the TCP site, read from the simulator's
-    MuJoCo model once (then cached on disk, keyed by the robot description's files)."""
-    from qdp.sim.assets import panda_description_dir
-
-    if robot != "panda":
-        raise ValueError(f"synthetic gripper clouds exist for the 'panda' only, got {robot!r}")
-    tag = _file_tag(panda_description_dir() / "chain.xml")
-    key = f"gripper_{robot}_{n}_{seed}_{tag}_v{_CACHE_VERSION}"
-
-    def build():
-        import mujoco
-
-        from qdp.sim.core import AssemblySim, SimConfig
-
-        sim = AssemblySim(SimConfig(furniture="one_leg", robot=robot))
-        m, d = sim.model, sim.data
-        mujoco.mj_resetData(m, d)
-        d.qpos[sim.arm_qpos] = sim.robot.home_qpos
-        d.qpos[sim.finger_qpos] = 0.0
-        mujoco.mj_kinematics(m, d)
-        Rt = d.site_xmat[sim.tcp_site].reshape(3, 3)
-        pt = d.site_xpos[sim.tcp_site]
-        rng = np.random.default_rng(seed)
-
-        def in_tcp(geom):
-            V, F = _mjmesh(m, geom)
-            Rg, pg = d.geom_xmat[geom].reshape(3, 3), d.geom_xpos[geom]
-            Vw = V @ Rg.T + pg
-            return (Vw - pt) @ Rt, F  # world -> TCP frame
-
-        def visual_mesh_geoms(body):
-            b = m.body(body).id
-            return [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_group[g] <= 2
-                    and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH]
-
-        hand_geoms = [g for g in visual_mesh_geoms("panda_link7") if "hand" in m.mesh(m.geom_dataid[g]).name]
-        if not hand_geoms:
-            raise RuntimeError("no visual hand mesh found on panda_link7 in the robot description")
-        out = {}
-        for name, geoms in (("hand", hand_geoms), ("left", visual_mesh_geoms("panda_leftfinger")),
-                            ("right", visual_mesh_geoms("panda_rightfinger"))):
-            meshes = [in_tcp(g) for g in geoms]
-            V = np.concatenate([v for v, _ in meshes])
-            off = np.cumsum([0] + [len(v) for v, _ in meshes[:-1]])
-            F = np.concatenate([f + o for (_, f), o in zip(meshes, off)])
-            pts, area = sample_surface(V, F, n, rng)
-            out[name] = pts.astype(np.float32)
-            out[name + "_area"] = np.array(area)
-        for side, j in (("left", sim.robot.finger_joints[0]), ("right", sim.robot.finger_joints[1])):
-            jid = m.joint(j).id
-            out[side + "_axis"] = (d.xaxis[jid] @ Rt).astype(np.float64)
-        return out
-
-    g = _cached(key, build)
-    return GripperGeometry(
-        hand=g["hand"], left=g["left"], right=g["right"],
-        left_axis=g["left_axis"] / np.linalg.norm(g["left_axis"]),
-        right_axis=g["right_axis"] / np.linalg.norm(g["right_axis"]),
-        areas=np.array([float(g["hand_area"]), float(g["left_area"]), float(g["right_area"])]),
-    )
 
 
 def background_points(lo: np.ndarray, hi: np.ndarray, n: int = CANONICAL_POINTS, seed: int = 0,

@@ -14,17 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from qdp.common.cache import cache_dir
 from qdp.sim.assets import furniture_mesh_dir
 
 TWIST_ANGLE = np.deg2rad(30.0)
 VARIANTS = ("nominal", "twisted")
-
-
-def cache_dir() -> Path:
-    """Folder for derived assets: ``$QDP_CACHE`` or ``~/.cache/qdp``."""
-    d = Path(os.environ.get("QDP_CACHE", Path.home() / ".cache" / "qdp"))
-    d.mkdir(parents=True, exist_ok=True)
-    return d
 
 
 def twist_fraction(y: np.ndarray, y0: float, y1: float) -> np.ndarray:

@@ -31,7 +31,7 @@ import torch
 from qdp.assembly.furniture import FurnitureSpec, PartKind
 from qdp.assembly.transforms import mat_to_quat, quat_to_mat
 from qdp.perception.registration import DEFAULT_RADII, SurfaceGrid, icp_grid, rot_about
-from qdp.perception.synthetic import canonical_part_points
+from qdp.perception.meshes import canonical_part_points
 from qdp.policies.qdp.states import folded_heading, leg_swing
 
 _RX90 = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # body y -> world z
@@ -84,7 +84,8 @@ def refine_config(name: str | None) -> RefineConfig | None:
 @lru_cache(maxsize=32)
 def part_grid(furniture: str, part: str, voxel: float, margin: float) -> SurfaceGrid:
     """The surface grid of a furniture part's nominal mesh (built once, cached on disk)."""
-    from qdp.perception.synthetic import CANONICAL_POINTS, _cached, _file_tag, load_obj, part_mesh, sample_surface
+    from qdp.perception.meshes import CANONICAL_POINTS, load_obj, part_mesh, sample_surface
+    from qdp.perception.meshes import cached_arrays as _cached, file_tag as _file_tag
 
     mesh = part_mesh(furniture, part)
 
@@ -101,7 +102,8 @@ def part_grid(furniture: str, part: str, voxel: float, margin: float) -> Surface
 def gripper_grids(robot: str, voxel: float, margin: float) -> tuple[SurfaceGrid, SurfaceGrid, SurfaceGrid, np.ndarray, np.ndarray]:
     """Surface grids of the hand and the two closed fingers in the tool frame, and the fingers'
     opening axes."""
-    from qdp.perception.synthetic import _cached, gripper_geometry
+    from qdp.perception.hand import gripper_geometry
+    from qdp.perception.meshes import cached_arrays as _cached
 
     import hashlib
 

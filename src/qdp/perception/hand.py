@@ -1,0 +1,117 @@
+"""The robot hand as data: its meshes in the tool-centre frame, and their canonical surface samples.
+
+Perception does not import the simulator. The hand's visual meshes (palm and the two fingers,
+closed, in the TCP-site frame) and the fingers' opening axes are stored in
+``qdp/perception/data/<robot>_hand.npz``, exported from the simulator's robot description by
+:mod:`qdp.sim.hand_geometry` (``python -m qdp.sim.hand_geometry``; a test keeps the committed file
+equal to the export). The same file serves a real rig's cloud, since the hand is the same.
+
+The Panda meshes come from ``gymnasium-robotics``' Franka description (MIT; see ``data/README.md``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from qdp.perception.meshes import CANONICAL_POINTS, cached_arrays, sample_surface
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+COMPONENTS = ("hand", "left", "right")
+_CACHE_VERSION = 2  # v1 keyed the sample by the robot description's chain.xml; v2 by the hand file
+
+
+@dataclass(frozen=True)
+class HandMeshes:
+    """Triangle meshes of the hand in the TCP frame, fingers closed.
+
+    Attributes: ``meshes`` ``{component: (vertices (V, 3) float64 m, faces (F, 3) int64)}`` for
+    ``hand``, ``left``, ``right``; ``left_axis``, ``right_axis`` ``(3,)`` float64 opening
+    directions (a finger at opening ``w`` sits ``w / 2`` along its axis); ``digest``: ten hex
+    digits of the file's content.
+    """
+
+    meshes: dict[str, tuple[np.ndarray, np.ndarray]]
+    left_axis: np.ndarray
+    right_axis: np.ndarray
+    digest: str
+
+    @classmethod
+    def from_arrays(cls, z) -> "HandMeshes":
+        """From the arrays of a hand file (``<c>_vertices``, ``<c>_faces``, ``<side>_axis``)."""
+        missing = [k for c in COMPONENTS for k in (f"{c}_vertices", f"{c}_faces")
+                   if k not in z] + [k for k in ("left_axis", "right_axis") if k not in z]
+        if missing:
+            raise ValueError(f"hand geometry lacks {missing}; regenerate it with python -m qdp.sim.hand_geometry")
+        h = hashlib.sha1()
+        for k in sorted(z.keys()):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(z[k]).tobytes())
+        return cls(meshes={c: (np.asarray(z[f"{c}_vertices"], np.float64), np.asarray(z[f"{c}_faces"], np.int64))
+                           for c in COMPONENTS},
+                   left_axis=np.asarray(z["left_axis"], np.float64), right_axis=np.asarray(z["right_axis"], np.float64),
+                   digest=h.hexdigest()[:10])
+
+
+def hand_file(robot: str = "panda") -> Path:
+    """Path of a robot's committed hand file."""
+    return DATA_DIR / f"{robot}_hand.npz"
+
+
+@lru_cache(maxsize=4)
+def hand_meshes(robot: str = "panda") -> HandMeshes:
+    """The committed hand geometry of ``robot``."""
+    path = hand_file(robot)
+    if not path.is_file():
+        known = sorted(p.name.removesuffix("_hand.npz") for p in DATA_DIR.glob("*_hand.npz"))
+        raise ValueError(f"synthetic gripper clouds exist for {known} only, got {robot!r} "
+                         f"(export one with python -m qdp.sim.hand_geometry --robot {robot})")
+    with np.load(path) as z:
+        return HandMeshes.from_arrays({k: z[k] for k in z.files})
+
+
+@dataclass(frozen=True)
+class GripperGeometry:
+    """Canonical gripper points in the tool-centre (TCP site) frame, fingers closed.
+
+    A finger's points at opening ``width`` are ``finger + (width / 2) * axis``.
+    Attributes: ``hand (M, 3)``, ``left (M, 3)``, ``right (M, 3)`` float32 m;
+    ``left_axis``, ``right_axis`` ``(3,)`` unit opening directions; ``areas (3,)`` m^2 of
+    hand, left, right.
+    """
+
+    hand: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    left_axis: np.ndarray
+    right_axis: np.ndarray
+    areas: np.ndarray
+
+
+@lru_cache(maxsize=4)
+def gripper_geometry(robot: str = "panda", n: int = CANONICAL_POINTS, seed: int = 0) -> GripperGeometry:
+    """Area-weighted surface samples of the hand and fingers (one generator, in that order),
+    cached on disk keyed by the hand file's content."""
+    geo = hand_meshes(robot)
+    key = f"gripper_{robot}_{n}_{seed}_{geo.digest}_v{_CACHE_VERSION}"
+
+    def build():
+        rng = np.random.default_rng(seed)
+        out = {}
+        for name in COMPONENTS:
+            pts, area = sample_surface(*geo.meshes[name], n, rng)
+            out[name] = pts.astype(np.float32)
+            out[name + "_area"] = np.array(area)
+        return out
+
+    g = cached_arrays(key, build)
+    return GripperGeometry(
+        hand=g["hand"], left=g["left"], right=g["right"],
+        left_axis=geo.left_axis / np.linalg.norm(geo.left_axis),
+        right_axis=geo.right_axis / np.linalg.norm(geo.right_axis),
+        areas=np.array([float(g["hand_area"]), float(g["left_area"]), float(g["right_area"])]),
+    )
