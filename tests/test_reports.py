@@ -1,4 +1,5 @@
-"""The evaluation's reports: Table 1 as Markdown, README splice, learning curves and Sankey PNGs.
+"""The evaluation's reports: Table 1 as Markdown, README splice, the Sankey counts and the report CLI
+(the figures themselves are tested in tests/evaluation/test_plots.py).
 
 Inputs are synthetic results files built here (fabricated but plausible numbers), written
 under pytest's tmp_path; nothing touches results/.
@@ -267,35 +268,6 @@ def _fabricate_curves() -> dict:
     return {"schema": "qdp-curves", "schema_version": 1, "furniture": "one_leg", "series": series}
 
 
-def _colors_present(img: Image.Image, color, tol: int = 12) -> int:
-    a = np.asarray(img.convert("RGB")).astype(int)
-    return int((np.abs(a - np.array(color)).max(axis=2) <= tol).sum())
-
-
-def test_learning_curves_png(tmp_path: Path):
-    curves = _fabricate_curves()
-    p = plots.learning_curves_png(curves, tmp_path / "curves.png")
-    img = Image.open(p)
-    # 5 panels (4 skills + task) in rows of 3 and a legend cell: 3 x 2 grid
-    assert img.size == (3 * (78 + 400 + 24) + 20, 78 + 2 * (42 + 300 + 58) + 16)
-    a = np.asarray(img.convert("RGB"))
-    assert (a.min(axis=2) < 200).mean() > 0.03                       # not blank
-    for name in curves["series"]:
-        assert _colors_present(img, plots.SERIES_COLORS[name]) > 200, name
-
-
-def test_learning_curves_gap_for_unreached_skill(tmp_path: Path):
-    curves = _fabricate_curves()
-    del curves["series"]["QDP-A"], curves["series"]["DP3"], curves["series"]["QDP"]
-    for pt in curves["series"]["BC"][:3]:
-        pt["per_skill"]["screw"] = {"mean": None, "std": None}
-    p = plots.learning_curves_png(curves, tmp_path / "c.png")
-    assert _colors_present(Image.open(p), plots.SERIES_COLORS["BC"]) > 100
-    bad = dict(curves, series={"BC": []})
-    with pytest.raises(ResultsError, match="non-empty list"):
-        plots.learning_curves_png(bad, tmp_path / "bad.png")
-
-
 def test_sankey_flows_match_the_results():
     r = fabricate_result("QDP", "qdp", ROWS[3][2], rollouts=30, repetitions=5, seed=3)
     fl = plots.sankey_flows(r, max_episodes=100)
@@ -317,25 +289,6 @@ def test_sankey_flows_match_the_results():
     t["episodes"] = [{"seed": 0, "repetition": 0, "success": False, "steps": 90,
                       "outcomes": [{"skill": "stabilize", "success": True, "steps": 50, "cause": None}]}]
     assert plots.sankey_flows(t)["failed"]["grasp"] == {"timeout": 1}
-
-
-def test_sankey_png_and_html(tmp_path: Path):
-    r = fabricate_result("QDP", "qdp", ROWS[3][2], rollouts=30, repetitions=5, seed=3, pose_share=0.4)
-    r["episodes"][5]["outcomes"][-1] = {"skill": r["episodes"][5]["outcomes"][-1]["skill"], "success": False,
-                                       "steps": 10, "cause": "sim_unstable"}
-    r["episodes"][5]["success"] = False
-    p = plots.sankey_png(r, tmp_path / "sankey.png")
-    img = Image.open(p)
-    assert img.size[0] == plots.W_SANKEY and 640 <= img.size[1] <= 1000
-    assert (np.asarray(img.convert("RGB")).min(axis=2) < 200).mean() > 0.05
-    for c in ("pose_estimation", "manipulation", "sim_unstable"):
-        assert _colors_present(img, plots.CAUSE_COLORS[c], tol=6) > 20, c
-    assert _colors_present(img, plots.DONE_COLOR, tol=6) > 100
-    h = plots.sankey_html(r, tmp_path / "sankey.html")
-    assert "sankey.png" in h.read_text() and "pose estimation" in h.read_text()
-    no_eps = dict(r, episodes=[])
-    with pytest.raises(ResultsError, match="no per-episode outcomes"):
-        plots.sankey_png(no_eps, tmp_path / "x.png")
 
 
 # ------------------------------------------------------------------------ CLI

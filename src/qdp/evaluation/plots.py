@@ -1,5 +1,5 @@
-"""Figures of the paper's evaluation drawn with PIL alone (no matplotlib): the learning curves
-of its Fig. 3 and the Sankey diagram of its Fig. 7.
+"""Figures of the paper's evaluation, drawn with matplotlib (Agg, no display needed): the learning
+curves of its Fig. 3 and the Sankey diagram of its Fig. 7.
 
 - :func:`learning_curves_png`: per-skill success rate (and whole-task success) against
   training step, one panel each, one line per method with a ±1 std band, shared legend.
@@ -8,7 +8,9 @@ of its Fig. 3 and the Sankey diagram of its Fig. 7.
   at the stage where they happen, split by cause (pose estimation, manipulation, simulation
   unstable, time-out).
 
-Inputs are the ``qdp-curves`` and ``qdp-eval`` dicts of :mod:`qdp.evaluation.reports`.
+Inputs are the ``qdp-curves`` and ``qdp-eval`` dicts of :mod:`qdp.evaluation.reports`. Figures
+are built on :class:`matplotlib.figure.Figure` with the Agg canvas, never through ``pyplot``,
+so plotting neither needs a display nor touches global backend state.
 """
 
 from __future__ import annotations
@@ -17,6 +19,14 @@ import html
 import math
 from pathlib import Path
 
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch, Rectangle
+from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+from qdp.common.files import atomic_path, write_text_atomic
 from qdp.evaluation.reports import (
     SKILL_ORDER,
     ResultsError,
@@ -29,8 +39,8 @@ SERIES_COLORS = {
     "QDP": (0, 114, 178), "QDP-A": (230, 159, 0), "DP3": (0, 158, 115), "BC": (204, 121, 167),
 }
 _EXTRA_COLORS = [(213, 94, 0), (86, 180, 233), (120, 120, 120), (240, 228, 66), (0, 0, 0)]
-SERIES_MARKERS = {"QDP": "circle", "QDP-A": "square", "DP3": "triangle", "BC": "diamond"}
-_MARKERS = ("circle", "square", "triangle", "diamond", "down")
+SERIES_MARKERS = {"QDP": "o", "QDP-A": "s", "DP3": "^", "BC": "D"}
+_MARKERS = ("o", "s", "^", "D", "v")
 
 CAUSE_COLORS = {
     "pose_estimation": (230, 159, 0),
@@ -48,73 +58,31 @@ W_SANKEY = 1500
 FLOW_COLOR = (110, 165, 215)
 DONE_COLOR = (0, 158, 115)
 SKIP_COLOR = (200, 200, 200)
+NODE_COLOR = (70, 70, 70)
 GRID = (228, 228, 228)
 AXIS = (60, 60, 60)
 TEXT = (25, 25, 25)
+NOTE = (90, 90, 90)
+DPI = 100  # figure sizes below are in pixels / DPI
 
 
-def _font(size: int):
-    from PIL import ImageFont
-
-    return ImageFont.load_default(size=size)
-
-
-def _text_size(draw, text: str, font) -> tuple[int, int]:
-    x0, y0, x1, y1 = draw.textbbox((0, 0), text, font=font)
-    return x1 - x0, y1 - y0
+def _c(rgb, alpha: float | None = None):
+    """An ``(r, g, b)`` 0-255 colour as matplotlib's 0-1 tuple."""
+    t = tuple(v / 255 for v in rgb)
+    return t if alpha is None else t + (alpha,)
 
 
-def _text(draw, xy, text, font, fill=TEXT, anchor="la"):
-    draw.text(xy, text, fill=fill, font=font, anchor=anchor)
+def _save(fig: Figure, path: str | Path) -> Path:
+    FigureCanvasAgg(fig)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=DPI, facecolor="white")
+    return Path(path)
 
 
-def _save(img, path: str | Path) -> Path:
-    import os
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        img.save(tmp, format="PNG", optimize=True)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
-
-
-def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
-    """Round tick values (1, 2, 2.5, 5 × 10^k steps) covering [lo, hi]."""
-    if hi <= lo:
-        hi = lo + 1.0
-    raw = (hi - lo) / max(n, 1)
-    mag = 10 ** math.floor(math.log10(raw))
-    step = next(m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= raw)
-    t0 = math.floor(lo / step) * step
-    ticks = []
-    t = t0
-    while t <= hi + 1e-9 * step:
-        ticks.append(round(t, 10))
-        t += step
-    return ticks
-
-
-def _fmt_step(v: float) -> str:
+def _fmt_step(v: float, _pos=None) -> str:
     if abs(v) >= 1000:
         return f"{v / 1000:g}k"
     return f"{v:g}"
-
-
-def _marker(draw, kind: str, x: float, y: float, r: float, fill) -> None:
-    if kind == "circle":
-        draw.ellipse([x - r, y - r, x + r, y + r], fill=fill, outline="white")
-    elif kind == "square":
-        draw.rectangle([x - r * 0.85, y - r * 0.85, x + r * 0.85, y + r * 0.85], fill=fill, outline="white")
-    elif kind == "triangle":
-        draw.polygon([(x, y - r * 1.1), (x - r, y + r * 0.75), (x + r, y + r * 0.75)], fill=fill, outline="white")
-    elif kind == "down":
-        draw.polygon([(x, y + r * 1.1), (x - r, y - r * 0.75), (x + r, y - r * 0.75)], fill=fill, outline="white")
-    else:  # diamond
-        draw.polygon([(x, y - r * 1.15), (x + r, y), (x, y + r * 1.15), (x - r, y)], fill=fill, outline="white")
 
 
 def _series_style(names: list[str]) -> dict[str, tuple[tuple[int, int, int], str]]:
@@ -136,8 +104,6 @@ def learning_curves_png(curves: dict, path: str | Path, title: str | None = None
     last cell (or a strip under the title when the grid is full). ``panel_size`` is the
     (width, height) in pixels of each panel's plotting area. Returns ``path``.
     """
-    from PIL import Image, ImageDraw
-
     validate_curves(curves, "curves")
     series: dict[str, list[dict]] = curves["series"]
     names = list(series)
@@ -149,121 +115,77 @@ def learning_curves_png(curves: dict, path: str | Path, title: str | None = None
     if any("task_success" in p for pts in series.values() for p in pts):
         panels.append(("task", f"{curves.get('furniture') or 'whole'} task success"))
     style = _series_style(names)
-
     steps = [p["training_step"] for pts in series.values() for p in pts]
-    xt = _nice_ticks(min(0.0, min(steps)), max(steps), 5)
-    xlo, xhi = xt[0], max(xt[-1], max(steps))
+    xlo, xhi = min(0.0, min(steps)), max(steps)
+    if xhi <= xlo:
+        xhi = xlo + 1.0
 
     ncol = min(3, len(panels) + 1) if len(panels) >= 2 else 2
     legend_cell = len(panels) % ncol != 0
     nrow = math.ceil((len(panels) + (1 if legend_cell else 0)) / ncol)
     pw, ph = panel_size
-    ml, mr, mt, mb = 78, 24, 42, 58            # margins of each panel around its plotting area
+    ml, mr, mt, mb = 78, 24, 42, 58            # margins of each panel around its plotting area (px)
     top = 78 if legend_cell else 118
     W = ncol * (ml + pw + mr) + 20
     H = top + nrow * (mt + ph + mb) + 16
-    img = Image.new("RGB", (W, H), "white")
-    d = ImageDraw.Draw(img)
-    f_title, f_panel, f_tick, f_label, f_leg = _font(22), _font(17), _font(13), _font(14), _font(15)
+    fig = Figure(figsize=(W / DPI, H / DPI), dpi=DPI)
 
     furn = curves.get("furniture") or ""
-    # (PIL's default font has no em dash or arrows: keep titles to ASCII, '±' and '·')
     title = title or (f"Learning curves{', ' + furn if furn else ''}: per-skill success rate vs training step")
-    _text(d, (W / 2, 16), title, f_title, anchor="ma")
+    fig.text(0.5, 1 - 14 / H, title, ha="center", va="top", fontsize=16, color=_c(TEXT))
     sub = curves.get("subtitle") or ("chained per-skill success (given the previous skill succeeded); "
                                      "band: ±1 std over repetitions")
-    _text(d, (W / 2, 46), sub, f_label, fill=(90, 90, 90), anchor="ma")
+    fig.text(0.5, 1 - 44 / H, sub, ha="center", va="top", fontsize=10.5, color=_c(NOTE))
 
-    def legend(x0: float, y0: float, vertical: bool) -> None:
-        x, y = x0, y0
-        for n in names:
-            col, mk = style[n]
-            d.line([x, y + 9, x + 34, y + 9], fill=col, width=3)
-            _marker(d, mk, x + 17, y + 9, 5.5, col)
-            _text(d, (x + 44, y + 9), n, f_leg, anchor="lm")
-            if vertical:
-                y += 30
-            else:
-                x += 44 + _text_size(d, n, f_leg)[0] + 36
+    def cell(k: int) -> tuple[float, float]:
+        r, c = divmod(k, ncol)
+        return 10 + c * (ml + pw + mr) + ml, top + r * (mt + ph + mb) + mt   # panel's top-left (px)
 
     for k, (key, ptitle) in enumerate(panels):
-        r, c = divmod(k, ncol)
-        x0 = 10 + c * (ml + pw + mr) + ml
-        y0 = top + r * (mt + ph + mb) + mt
-        x1, y1 = x0 + pw, y0 + ph
-
-        def X(v, x0=x0):
-            return x0 + (v - xlo) / (xhi - xlo) * pw
-
-        def Y(v, y1=y1):
-            return y1 - v * ph
-
-        _text(d, ((x0 + x1) / 2, y0 - 30), ptitle, f_panel, anchor="ma")
-        for t in [i / 5 for i in range(6)]:
-            d.line([x0, Y(t), x1, Y(t)], fill=GRID, width=1)
-            d.line([x0 - 5, Y(t), x0, Y(t)], fill=AXIS, width=1)
-            _text(d, (x0 - 9, Y(t)), f"{t:.1f}", f_tick, anchor="rm")
-        for t in xt:
-            if xlo - 1e-9 <= t <= xhi + 1e-9:
-                d.line([X(t), y0, X(t), y1], fill=GRID, width=1)
-                d.line([X(t), y1, X(t), y1 + 5], fill=AXIS, width=1)
-                _text(d, (X(t), y1 + 9), _fmt_step(t), f_tick, anchor="ma")
-        _text(d, ((x0 + x1) / 2, y1 + 30), "training step", f_label, anchor="ma")
-        if c == 0:
-            lab = "success rate"
-            tw, th = _text_size(d, lab, f_label)
-            tile = Image.new("RGB", (tw + 4, th + 8), "white")
-            _text(ImageDraw.Draw(tile), (2, 2), lab, f_label)
-            tile = tile.rotate(90, expand=True)
-            img.paste(tile, (int(x0 - 66), int((y0 + y1) / 2 - tile.height / 2)))
-
-        # bands on a translucent layer, then lines and markers
-        band = Image.new("RGBA", img.size, (0, 0, 0, 0))
-        bd = ImageDraw.Draw(band)
-        lines = []
+        x0, y0 = cell(k)
+        ax = fig.add_axes((x0 / W, 1 - (y0 + ph) / H, pw / W, ph / H))
+        ax.set_xlim(xlo, xhi)
+        ax.set_ylim(0.0, 1.0)
+        ax.set_yticks(np.linspace(0, 1, 6))
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _p: f"{v:.1f}"))
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
+        ax.xaxis.set_major_formatter(FuncFormatter(_fmt_step))
+        ax.grid(True, color=_c(GRID), linewidth=1)
+        ax.set_axisbelow(True)
+        for sp in ax.spines.values():
+            sp.set_color(_c(AXIS))
+        ax.tick_params(colors=_c(AXIS), labelcolor=_c(TEXT), labelsize=9.5)
+        ax.set_title(ptitle, fontsize=12.5, color=_c(TEXT), pad=10)
+        ax.set_xlabel("training step", fontsize=10.5, color=_c(TEXT))
+        if k % ncol == 0:
+            ax.set_ylabel("success rate", fontsize=10.5, color=_c(TEXT))
         for n in names:
             col, mk = style[n]
             pts = sorted(series[n], key=lambda p: p["training_step"])
-            seg, segs = [], []
+            x, m, s = [], [], []
             for p in pts:
                 rate = p.get("task_success") if key == "task" else p["per_skill"].get(key)
-                m = rate.get("mean") if rate else None
-                if m is None:
-                    if seg:
-                        segs.append(seg)
-                    seg = []
-                    continue
-                s = rate.get("std") or 0.0
-                seg.append((p["training_step"], m, s))
-            if seg:
-                segs.append(seg)
-            for seg in segs:
-                if len(seg) >= 2 and any(s > 0 for _, _, s in seg):
-                    upper = [(X(t), Y(min(1.0, m + s))) for t, m, s in seg]
-                    lower = [(X(t), Y(max(0.0, m - s))) for t, m, s in reversed(seg)]
-                    bd.polygon(upper + lower, fill=col + (40,))
-                lines.append((col, mk, [(X(t), Y(m)) for t, m, _ in seg]))
-        img.paste(Image.alpha_composite(img.convert("RGBA"), band).convert("RGB"))
-        d = ImageDraw.Draw(img)
-        for col, mk, xy in lines:
-            if len(xy) >= 2:
-                d.line(xy, fill=col, width=3, joint="curve")
-        for col, mk, xy in lines:
-            for x, y in xy:
-                _marker(d, mk, x, y, 5.5, col)
-        d.rectangle([x0, y0, x1, y1], outline=AXIS, width=1)
+                mean = rate.get("mean") if rate else None
+                x.append(p["training_step"])
+                m.append(np.nan if mean is None else mean)       # NaN: a gap in line and band
+                s.append(np.nan if mean is None else (rate.get("std") or 0.0))
+            x, m, s = np.asarray(x, float), np.asarray(m, float), np.asarray(s, float)
+            if np.nansum(s) > 0:
+                ax.fill_between(x, np.clip(m - s, 0, 1), np.clip(m + s, 0, 1), color=_c(col, 0.16),
+                                linewidth=0, zorder=2)
+            ax.plot(x, m, color=_c(col), linewidth=2.2, marker=mk, markersize=7, markeredgecolor="white",
+                    markeredgewidth=1.0, zorder=3, clip_on=False)
 
+    handles = [Line2D([], [], color=_c(style[n][0]), marker=style[n][1], linewidth=2.2, markersize=7,
+                      markeredgecolor="white") for n in names]
     if legend_cell:
-        k = len(panels)
-        r, c = divmod(k, ncol)
-        x0 = 10 + c * (ml + pw + mr) + ml
-        y0 = top + r * (mt + ph + mb) + mt
-        _text(d, (x0 + 10, y0 + 10), "method", f_panel)
-        legend(x0 + 14, y0 + 44, vertical=True)
+        x0, y0 = cell(len(panels))
+        fig.legend(handles, names, loc="upper left", bbox_to_anchor=(x0 / W, 1 - y0 / H), frameon=False,
+                   title="method", title_fontsize=12.5, fontsize=11, alignment="left", labelspacing=1.0)
     else:
-        total = sum(44 + _text_size(d, n, f_leg)[0] + 36 for n in names) - 36
-        legend(W / 2 - total / 2, 74, vertical=False)
-    return _save(img, path)
+        fig.legend(handles, names, loc="upper center", bbox_to_anchor=(0.5, 1 - 66 / H), frameon=False,
+                   ncol=len(names), fontsize=11)
+    return _save(fig, path)
 
 
 # ============================================================================ Sankey
@@ -336,14 +258,12 @@ def _cause_order(flows: dict) -> list[str]:
     return order + sorted(seen - set(order))
 
 
-def _band(draw, xa: float, ya0: float, ya1: float, xb: float, yb0: float, yb1: float, fill, n: int = 40) -> None:
+def _band(ax, xa: float, ya0: float, ya1: float, xb: float, yb0: float, yb1: float, color, n: int = 40) -> None:
     """A flow band from the vertical segment (xa, ya0..ya1) to (xb, yb0..yb1), smooth-stepped."""
-    def ease(t):
-        return t * t * (3 - 2 * t)
-
-    top = [(xa + (xb - xa) * t, ya0 + (yb0 - ya0) * ease(t)) for t in (i / n for i in range(n + 1))]
-    bot = [(xa + (xb - xa) * t, ya1 + (yb1 - ya1) * ease(t)) for t in (i / n for i in range(n, -1, -1))]
-    draw.polygon(top + bot, fill=fill)
+    t = np.linspace(0.0, 1.0, n + 1)
+    ease = t * t * (3 - 2 * t)
+    ax.fill_between(xa + (xb - xa) * t, ya0 + (yb0 - ya0) * ease, ya1 + (yb1 - ya1) * ease, color=color,
+                    linewidth=0, zorder=1)
 
 
 def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: str | None = None) -> Path:
@@ -353,10 +273,8 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
     proportional to episode counts (a non-zero flow is at least 2 px wide so it stays
     visible); at each skill the failures branch down to one box per cause, coloured by cause,
     each labelled with its count. Uses the first ``max_episodes`` episodes (see
-    :func:`sankey_flows`). Returns ``path``.
+    :func:`sankey_flows`). The image is :data:`W_SANKEY` pixels wide. Returns ``path``.
     """
-    from PIL import Image, ImageDraw
-
     fl = sankey_flows(result, max_episodes)
     N = fl["episodes"]
     causes = _cause_order(fl)
@@ -372,27 +290,23 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
     fail_y0 = y_top + main_h + 60          # failure boxes start here
     stack = max([sum(hgt(n) + gap for n in fl["failed"][s].values() if n) - gap for s in stages[1:-1]] + [0])
     W, H = W_SANKEY, int(max(640, fail_y0 + stack + 100))
-    img = Image.new("RGB", (W, H), "white")
-    f_title, f_node, f_cnt, f_small, f_leg = _font(22), _font(16), _font(15), _font(13), _font(14)
-    d = ImageDraw.Draw(img)
+    fig = Figure(figsize=(W / DPI, H / DPI), dpi=DPI)
+    ax = fig.add_axes((0, 0, 1, 1))        # data coordinates are pixels, y down
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    ax.axis("off")
+    renderer = FigureCanvasAgg(fig).get_renderer()
 
     label = result.get("label") or result.get("name")
     what = f"{result['furniture']}" + (f", randomness {result['randomness']}" if result.get("randomness") else "")
     title = title or f"{label} on {what}: success and failure flows over {N} roll-outs"
-    font = f_title
-    for size in (20, 18, 16, 14):  # a long row label shrinks the title rather than running off the image
-        if _text_size(d, title, font)[0] <= W - 20:
+    t = ax.text(W / 2, 14, title, ha="center", va="top", fontsize=16, color=_c(TEXT))
+    for size in (14.5, 13, 11.5, 10):  # a long row label shrinks the title rather than running off the image
+        if t.get_window_extent(renderer).width <= W - 20:
             break
-        font = _font(size)
-    _text(d, (W / 2, 16), title, font, anchor="ma")
-    _text(d, (W / 2, 46), "band widths proportional to roll-outs; failures branch off at the skill that failed, "
-                          "split by cause", f_small, fill=(90, 90, 90), anchor="ma")
-
-    layer = Image.new("RGBA", img.size, (0, 0, 0, 0))
-    ld = ImageDraw.Draw(layer)
-    node_boxes = []
-    fail_boxes = []
-    flow_labels = []
+        t.set_fontsize(size)
+    ax.text(W / 2, 46, "band widths proportional to roll-outs; failures branch off at the skill that failed, "
+                       "split by cause", ha="center", va="top", fontsize=9.5, color=_c(NOTE))
 
     for i, st in enumerate(stages):
         x = xs[i]
@@ -406,14 +320,24 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
             note = f"{fl['passed'][st]}/{att} passed" if att else "not attempted"
             if att and skp:
                 note += f", {skp} skipped"
-        n_skip = fl["skipped"].get(st, 0)
-        node_boxes.append((x, y_top, x + node_w, y_top + hgt(n_in), st, note, hgt(n_in - n_skip)))
+        # the node: attempted roll-outs dark (green at the end), skipped ones light grey below
+        h_in, h_att = hgt(n_in), hgt(n_in - fl["skipped"].get(st, 0))
+        if h_in > 0:
+            ax.add_patch(Rectangle((x, y_top), node_w, max(h_in, 2), color=_c(SKIP_COLOR), linewidth=0, zorder=3))
+        if h_att > 0:
+            col = DONE_COLOR if st == "assembled" else NODE_COLOR
+            ax.add_patch(Rectangle((x, y_top), node_w, max(h_att, 2), color=_c(col), linewidth=0, zorder=3))
+        ax.text(x + node_w / 2, y_top - 17, st, ha="center", va="bottom", fontsize=12, color=_c(TEXT))
+        ax.text(x + node_w / 2, y_top - 1, note, ha="center", va="bottom", fontsize=9.5, color=_c(NODE_COLOR))
         if st == "assembled":
             break
         if n_out > 0:
             h = hgt(n_out)
-            _band(ld, x + node_w, y_top, y_top + h, xs[i + 1], y_top, y_top + h, FLOW_COLOR + (120,))
-            flow_labels.append(((x + node_w + xs[i + 1]) / 2, y_top + h / 2, n_out, h))
+            _band(ax, x + node_w, y_top, y_top + h, xs[i + 1], y_top, y_top + h, _c(FLOW_COLOR, 120 / 255))
+            mx = (x + node_w + xs[i + 1]) / 2
+            inside = h >= 24
+            ax.text(mx, y_top + h / 2 if inside else y_top + h + 4, str(n_out), ha="center",
+                    va="center" if inside else "top", fontsize=11, color=_c(TEXT), zorder=4)
         if st == "start":
             continue
         # failures of this skill, stacked under the passing part of the node
@@ -423,44 +347,23 @@ def sankey_png(result: dict, path: str | Path, max_episodes: int = 100, title: s
         by = fail_y0
         for c, n in fails:
             h = hgt(n)
-            _band(ld, x + node_w, ya, ya + h, bx, by, by + h, CAUSE_COLORS.get(c, (120, 120, 120)) + (150,))
-            fail_boxes.append((bx, by, bx + 14, by + h, c, n))
+            col = CAUSE_COLORS.get(c, (120, 120, 120))
+            _band(ax, x + node_w, ya, ya + h, bx, by, by + h, _c(col, 150 / 255))
+            ax.add_patch(Rectangle((bx, by), 14, max(h, 2), color=_c(col), linewidth=0, zorder=3))
+            ax.text(bx + 20, by + max(h, 2) / 2, f"{n} {CAUSE_LABELS.get(c, c)}", ha="left", va="center",
+                    fontsize=9.5, color=_c(TEXT))
             ya += h
             by += h + gap
-    img.paste(Image.alpha_composite(img.convert("RGBA"), layer).convert("RGB"))
-    d = ImageDraw.Draw(img)
-
-    for x, y, n, h in flow_labels:
-        s = str(n)
-        th = _text_size(d, s, f_cnt)[1]
-        if h >= th + 6:
-            _text(d, (x, y), s, f_cnt, anchor="mm")
-        else:
-            _text(d, (x, y - h / 2 - 4), s, f_cnt, anchor="md")
-    for x0, y0, x1, y1, st, note, h_att in node_boxes:
-        col = (DONE_COLOR if st == "assembled" else (70, 70, 70))
-        if y1 > y0:  # skipped roll-outs (skill not attempted) in light grey below the attempted ones
-            d.rectangle([x0, y0, x1, max(y1, y0 + 2)], fill=SKIP_COLOR)
-        if h_att > 0:
-            d.rectangle([x0, y0, x1, max(y0 + h_att, y0 + 2)], fill=col)
-        _text(d, ((x0 + x1) / 2, y0 - 34), st, f_node, anchor="ma")
-        _text(d, ((x0 + x1) / 2, y0 - 14), note, f_small, fill=(70, 70, 70), anchor="ma")
-    for x0, y0, x1, y1, c, n in fail_boxes:
-        col = CAUSE_COLORS.get(c, (120, 120, 120))
-        d.rectangle([x0, y0, x1, max(y1, y0 + 2)], fill=col)
-        _text(d, (x1 + 6, (y0 + max(y1, y0 + 2)) / 2), f"{n} {CAUSE_LABELS.get(c, c)}", f_small, anchor="lm")
 
     # legend: the two kinds of flow, then the failure causes present
-    ly, lx = H - 46, x_left
     items = [(FLOW_COLOR, "continuing"), (DONE_COLOR, f"assembled: {fl['assembled']}/{N} ({fl['assembled'] / N:.0%})")]
     if any(fl["skipped"].values()):
         items.append((SKIP_COLOR, "skill not attempted (passed through)"))
     items += [(CAUSE_COLORS.get(c, (120, 120, 120)), "failed: " + CAUSE_LABELS.get(c, c)) for c in causes]
-    for col, lab in items:
-        d.rectangle([lx, ly, lx + 16, ly + 16], fill=col)
-        _text(d, (lx + 22, ly + 8), lab, f_leg, anchor="lm")
-        lx += 22 + _text_size(d, lab, f_leg)[0] + 30
-    return _save(img, path)
+    fig.legend([Patch(color=_c(col)) for col, _ in items], [lab for _, lab in items], loc="lower left",
+               bbox_to_anchor=(x_left / W, 22 / H), ncol=len(items), frameon=False, fontsize=10.5,
+               handlelength=1.2, handleheight=1.2, columnspacing=2.2, borderaxespad=0)
+    return _save(fig, path)
 
 
 def sankey_html(result: dict, path: str | Path, max_episodes: int = 100, png_name: str | None = None,
@@ -492,6 +395,4 @@ def sankey_html(result: dict, path: str | Path, max_episodes: int = 100, png_nam
         + f"<tr><td>assembled</td><td colspan={3 + len(causes)}>{fl['assembled']} / {fl['episodes']}</td></tr>"
         "</table>"
     )
-    from qdp.evaluation.reports import _write_atomic
-
-    return _write_atomic(path, page)
+    return write_text_atomic(path, page)
