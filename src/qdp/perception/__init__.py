@@ -5,6 +5,8 @@ Every source produces a :class:`PointCloud` (``points (N, 3)`` float32 world met
 :class:`CloudSource` contract ``cloud(obs) -> PointCloud``:
 
 * :class:`SyntheticCloud` — mesh samples moved by part poses, plus table and gripper (training);
+  the part meshes load through trimesh (:mod:`~qdp.perception.meshes`), the robot hand is a
+  data file (:mod:`~qdp.perception.hand`), so perception never builds a simulator;
 * :class:`RenderedCloud` — the simulator's depth cameras through the real-rig pipeline;
 * :func:`preprocess` — K calibrated RGB-D frames (files or RealSense) to an N-point cloud.
 

@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 
 from qdp.common.files import write_bytes_atomic
+from qdp.sim.core import AssemblySim, SimConfig
 
 COMPONENTS = ("hand", "left", "right")
 """The hand's rigid pieces, in the order clouds sample them: palm, left finger, right finger."""
@@ -45,8 +46,6 @@ def hand_meshes(robot: str = "panda") -> dict[str, np.ndarray]:
     order), plus ``"left_axis"``, ``"right_axis"``: ``(3,)`` float64 opening direction of each
     finger's slide joint (a finger at opening ``w`` sits ``w / 2`` along it).
     """
-    from qdp.sim.core import AssemblySim, SimConfig
-
     if robot != "panda":
         raise ValueError(f"hand geometry is exported for the 'panda' only, got {robot!r}")
     sim = AssemblySim(SimConfig(furniture="one_leg", robot=robot))
