@@ -38,11 +38,6 @@ def test_unknown_robot_names_the_fix():
         hand_meshes("kinova")
 
 
-# perception -> sim arrows still to cut (scene constants and the twisted-leg mesh live in sim/);
-# the list may only shrink
-KNOWN = {("meshes.py", "qdp.sim.scene"), ("meshes.py", "qdp.sim.shapes"), ("synthetic.py", "qdp.sim.scene")}
-
-
 def test_perception_imports_neither_the_simulator_nor_mujoco():
     import ast
     from pathlib import Path
@@ -57,4 +52,4 @@ def test_perception_imports_neither_the_simulator_nor_mujoco():
             for n in names:
                 if n == "mujoco" or n.startswith("mujoco.") or n == "qdp.sim" or n.startswith("qdp.sim."):
                     found.add((f.name, n))
-    assert found <= KNOWN, f"perception imports the simulator: {sorted(found - KNOWN)}"
+    assert not found, f"perception imports the simulator: {sorted(found)}"

@@ -31,7 +31,7 @@ from typing import Callable
 import numpy as np
 import trimesh
 
-from qdp.assembly.furniture import PartKind, get_furniture
+from qdp.assembly.shapes import part_mesh
 from qdp.common.cache import cache_dir
 from qdp.common.files import write_bytes_atomic
 
@@ -134,26 +134,13 @@ def file_tag(path: str | Path) -> str:
 
 
 # ----------------------------------------------------------------------------- parts
-def part_mesh(furniture: str, part: str, variant: str = "nominal") -> Path:
-    """Path of the OBJ mesh of a furniture part (for a shape variant, the derived mesh)."""
-    from qdp.sim.scene import leg_body_span
-    from qdp.sim.shapes import variant_mesh
-
-    spec = get_furniture(furniture)
-    p = spec.part(part)
-    if variant != "nominal" and p.kind != PartKind.LEG:
-        raise ValueError(f"shape variants apply to legs; {part!r} is a {p.kind.value}")
-    y0, y1 = leg_body_span(spec)
-    return Path(variant_mesh(spec.mesh_dir, p.mesh, variant, y0, y1))
-
-
 @lru_cache(maxsize=64)
 def canonical_part_points(furniture: str, part: str, variant: str = "nominal",
                           n: int = CANONICAL_POINTS, seed: int = 0) -> tuple[np.ndarray, float]:
     """Area-weighted surface sample of a part's mesh in its body frame.
 
     Returns ``(points (n, 3) float32 m, area m^2)``, read-only. The mesh is the FurnitureBench
-    OBJ the simulator renders (for a shape variant, the derived mesh of :mod:`qdp.sim.shapes`).
+    OBJ the simulator renders (for a shape variant, the derived mesh of :mod:`qdp.assembly.shapes`).
     """
     mesh = part_mesh(furniture, part, variant)
     key = f"part_{mesh.stem}_{variant}_{n}_{seed}_{file_tag(mesh)}_v{_CACHE_VERSION}"

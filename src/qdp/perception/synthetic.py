@@ -22,7 +22,9 @@ transforms them and shuffles the point order. Labels follow :mod:`qdp.perception
 from __future__ import annotations
 
 import numpy as np
+import torch
 
+from qdp.assembly.cell import WORKSPACE_X, WORKSPACE_Y, FixtureSpec
 from qdp.assembly.furniture import FurnitureSpec, PartKind, get_furniture
 from qdp.assembly.transforms import quat_to_mat
 from qdp.perception.hand import gripper_geometry
@@ -37,10 +39,8 @@ SCENE_MARGIN = 0.06
 
 
 def scene_box(z_max: float = 0.45, margin: float = SCENE_MARGIN) -> tuple[np.ndarray, np.ndarray]:
-    """``(lo (3,), hi (3,))`` world box (m) of the scene: the simulator's workspace in x and
+    """``(lo (3,), hi (3,))`` world box (m) of the scene: the cell's workspace in x and
     y widened by ``margin``, and ``z`` from 1 cm below the table to ``z_max``."""
-    from qdp.sim.scene import WORKSPACE_X, WORKSPACE_Y
-
     lo = np.array([WORKSPACE_X[0] - margin, WORKSPACE_Y[0] - margin, -0.01])
     hi = np.array([WORKSPACE_X[1] + margin, WORKSPACE_Y[1] + margin, z_max])
     return lo, hi
@@ -51,14 +51,12 @@ def background_points(lo: np.ndarray, hi: np.ndarray, n: int = CANONICAL_POINTS,
     """Area-weighted sample of the work-table surface (``z = 0``) inside the box's ``x, y``
     and, with ``fixture``, of the corner fixture's visible faces (top and four sides).
     Returns ``(points (n, 3) float32 world m, area m^2)``."""
-    from qdp.sim.scene import FixtureSpec
-
     quads = [((lo[0], lo[1], 0.0), (hi[0] - lo[0], 0, 0), (0, hi[1] - lo[1], 0))]
     if fixture:
         fx = FixtureSpec()
         cx, cy = fx.corner
         t, h = fx.thickness, fx.height
-        boxes = [  # (x0, y0, sx, sy) footprints of the front and side walls (as sim.scene)
+        boxes = [  # (x0, y0, sx, sy) footprints of the front and side walls (as sim.scene builds them)
             (cx, cy - fx.front_length, t, fx.front_length),
             (cx - fx.side_length + t, cy, fx.side_length, t),
         ]
@@ -254,8 +252,6 @@ class SyntheticCloud:
         Returns:
             ``points (B, N, 3)`` float32 (world, m) and ``labels (B, N)`` int64.
         """
-        import torch
-
         poses = torch.as_tensor(part_poses)
         if poses.ndim != 3 or poses.shape[1:] != (self.n_parts, 7):
             raise ValueError(f"part_poses must have shape (B, {self.n_parts}, 7), got {tuple(poses.shape)}")
@@ -297,8 +293,6 @@ class SyntheticCloud:
         return pts, lab.contiguous()
 
     def _torch_canon(self, dev):
-        import torch
-
         key = str(dev)
         cache = getattr(self, "_tc", {})
         if key not in cache:
@@ -312,8 +306,6 @@ class SyntheticCloud:
 
 def _quat_to_mat_torch(q):
     """``(..., 4)`` wxyz quaternions -> ``(..., 3, 3)`` rotation matrices (torch)."""
-    import torch
-
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     w, x, y, z = q.unbind(-1)
     return torch.stack([

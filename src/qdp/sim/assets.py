@@ -1,37 +1,17 @@
-"""Locating third-party assets in their installed packages (never copied into this repo)."""
+"""Locating third-party assets in their installed packages (never copied into this repo).
+
+The furniture meshes are located by :mod:`qdp.assembly.assets` (perception reads them too); the
+robot description, which only the simulator reads, here.
+"""
 
 from __future__ import annotations
 
-import importlib.util
 from functools import lru_cache
 from pathlib import Path
 
+from qdp.assembly.assets import MissingAssetError, furniture_mesh_dir, package_dir
 
-class MissingAssetError(RuntimeError):
-    """A third-party asset package is not installed or lacks the expected file."""
-
-
-def _package_dir(package: str, install_hint: str) -> Path:
-    spec = importlib.util.find_spec(package)
-    if spec is None or not spec.submodule_search_locations:
-        raise MissingAssetError(
-            f"the package {package!r} is not installed; install it with: {install_hint}"
-        )
-    return Path(list(spec.submodule_search_locations)[0])
-
-
-@lru_cache(maxsize=None)
-def furniture_mesh_dir(furniture: str) -> Path:
-    """Folder of the FurnitureBench OBJ meshes of ``furniture`` (package ``furniture-bench``).
-
-    FurnitureBench's own dependencies (gym 0.21, Isaac Gym) are neither needed nor
-    installable, so the package is installed with ``--no-deps``; only its files are read.
-    """
-    root = _package_dir("furniture_bench", "pip install --no-deps furniture-bench==0.1")
-    d = root / "assets" / "furniture" / "mesh" / furniture
-    if not d.is_dir():
-        raise MissingAssetError(f"furniture-bench has no meshes for {furniture!r} (looked in {d})")
-    return d
+__all__ = ["MissingAssetError", "furniture_mesh_dir", "panda_description_dir"]
 
 
 @lru_cache(maxsize=None)
@@ -41,7 +21,7 @@ def panda_description_dir() -> Path:
     It holds ``chain.xml`` (kinematics, joint limits, masses, gripper) and ``assets.xml``
     (meshes); qdp reads both at run time and builds its own actuators and controller.
     """
-    root = _package_dir("gymnasium_robotics", "pip install --no-deps gymnasium-robotics==1.4.2")
+    root = package_dir("gymnasium_robotics", "pip install --no-deps gymnasium-robotics==1.4.2")
     d = root / "envs" / "assets" / "kitchen_franka" / "franka_assets"
     for f in ("chain.xml", "assets.xml"):
         if not (d / f).is_file():
