@@ -11,9 +11,10 @@ order — which is what the sampled points depend on.
 what the shipped encoders were trained on, and trimesh's sampler, while drawing from the same
 distribution, consumes the random stream differently (one ``random(n)`` scaled by the total
 area and a ``searchsorted`` on the cumulative areas, then ``(n, 2)`` barycentric draws folded by
-subtracting one) — on the square-table meshes with the same seed, none of its 32768 points
-coincides with the shipped sample. The sampler here is ``Generator.choice`` over the triangle
-areas, then two ``random(n)`` draws reflected into the triangle (``u, v -> 1 - u, 1 - v``).
+subtracting one) — on the square-table tabletop and leg4 meshes with the same seed, none of
+its 32768 points coincides with any point of the shipped sample (measured with trimesh 5.2.5).
+The sampler here is ``Generator.choice`` over the triangle areas, then two ``random(n)`` draws
+reflected into the triangle (``u, v -> 1 - u, 1 - v``).
 
 **Cache**: samples are stored as ``.npz`` under ``$QDP_CACHE/pointcloud`` (default
 ``~/.cache/qdp``), keyed by what determines them, written atomically, rebuilt when unreadable.
