@@ -6,7 +6,8 @@ closed, in the TCP-site frame) and the fingers' opening axes are stored in
 :mod:`qdp.sim.hand_geometry` (``python -m qdp.sim.hand_geometry``; a test keeps the committed file
 equal to the export). The same file serves a real rig's cloud, since the hand is the same.
 
-The Panda meshes come from ``gymnasium-robotics``' Franka description (MIT; see ``data/README.md``).
+The Panda meshes come from ``gymnasium-robotics``' Franka description (Apache-2.0 origin; see
+``data/README.md``).
 """
 
 from __future__ import annotations
