@@ -45,7 +45,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from qdp.data.collect import CollectConfig, collect
-    from qdp.evaluation.video import write_json_atomic
+    from qdp.common.files import write_json_atomic
 
     tmp = tempfile.mkdtemp(prefix="qdp-collect-")
     path = args.keep or os.path.join(tmp, "square_table.zarr")

@@ -162,7 +162,7 @@ def main() -> int:
         out["refine_ms_batch1_median"] = round(1000 * float(np.median(t_refine)), 2)
     env.close()
     if a.out:
-        from qdp.evaluation.video import write_json_atomic
+        from qdp.common.files import write_json_atomic
 
         write_json_atomic(a.out, out)
     return 0

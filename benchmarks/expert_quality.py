@@ -103,7 +103,7 @@ def main() -> None:
         "workers": args.workers,
         "failed_seeds": [ep["seed"] for ep in episodes if not ep["success"]],
     }
-    from qdp.evaluation.video import write_json_atomic
+    from qdp.common.files import write_json_atomic
 
     write_json_atomic(args.out, result)
     print(json.dumps({k: v for k, v in result.items() if k != "failed_seeds"}, indent=2))

@@ -95,7 +95,7 @@ def main() -> int:
            "wall_time_s": round(time.perf_counter() - t0, 1)}
     print(json.dumps(res, indent=1))
     if a.out:
-        from qdp.evaluation.video import write_json_atomic
+        from qdp.common.files import write_json_atomic
 
         write_json_atomic(a.out, res)
     return 0

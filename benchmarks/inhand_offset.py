@@ -101,7 +101,7 @@ def main() -> int:
     text = json.dumps(res, indent=1)
     print(text)
     if a.out:
-        from qdp.evaluation.video import write_json_atomic
+        from qdp.common.files import write_json_atomic
 
         write_json_atomic(a.out, res)
     return 0

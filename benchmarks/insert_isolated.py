@@ -70,7 +70,7 @@ def main() -> int:
            "dropped": sum(r["dropped"] for r in tried), "episodes": rows}
     print(res["inserted"], "/", res["attempts"], "inserted;", res["dropped"], "dropped")
     if a.out:
-        from qdp.evaluation.video import write_json_atomic
+        from qdp.common.files import write_json_atomic
 
         write_json_atomic(a.out, res)
     return 0

@@ -209,7 +209,7 @@ def main() -> int:
             }
             print(key, res["results"][key])
     if a.out:
-        from qdp.evaluation.video import write_json_atomic
+        from qdp.common.files import write_json_atomic
 
         write_json_atomic(a.out, res)
     return 0

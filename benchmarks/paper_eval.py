@@ -149,7 +149,7 @@ def main() -> int:
                 pts.append({"training_step": st, "training_fraction": round(frac, 3), "per_skill": r["per_skill"],
                             "task_success": r["task_success"]})
             series[name] = pts
-        from qdp.evaluation.video import write_json_atomic
+        from qdp.common.files import write_json_atomic
 
         write_json_atomic(curves_path, {"schema": "qdp-curves", "schema_version": 1, "furniture": "one_leg",
                                         "rollouts_per_point": CR, "series": series})
@@ -161,7 +161,7 @@ def main() -> int:
         sh([QDP, "report", "curves", str(curves_path), "--out", str(res_dir / "learning_curves.png")], log)
     if "qdp" in rows:
         sh([QDP, "report", "sankey", str(res_dir / "qdp.json"), "--out", str(res_dir / "sankey_qdp.png")], log)
-    from qdp.evaluation.video import write_json_atomic
+    from qdp.common.files import write_json_atomic
 
     write_json_atomic(res_dir / "run_log.json", {"command": "python benchmarks/paper_eval.py " + " ".join(sys.argv[1:]),
                                                  "rollouts": R, "repetitions": S, "curve_rollouts": CR,

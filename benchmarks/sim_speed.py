@@ -28,7 +28,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import qdp  # noqa: E402
-from qdp.evaluation.video import write_json_atomic  # noqa: E402
+from qdp.common.files import write_json_atomic  # noqa: E402
 from qdp.scripted.hardcoded import HardcodedScrewMotion  # noqa: E402
 from qdp.sim.env import AssemblyEnv  # noqa: E402
 

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent, QueryRecord, query_name
-from qdp.evaluation.video import VideoWriter, write_json_atomic
+from qdp.common.files import write_json_atomic
+from qdp.common.video import VideoWriter
 
 PANEL_W = 256
 DEFAULT_CHECKPOINTS = "checkpoints/qdp_cpu_square_table"

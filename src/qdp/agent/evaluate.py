@@ -136,7 +136,7 @@ def summarize(cfg: HierarchyEvalConfig, episodes: list[dict]) -> dict:
 
 def evaluate_hierarchy(cfg: HierarchyEvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation and write its results JSON to ``out``."""
-    from qdp.evaluation.video import write_json_atomic
+    from qdp.common.files import write_json_atomic
 
     out = Path(out)
     folder = out.with_name(out.stem + ".episodes")

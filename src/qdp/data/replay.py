@@ -16,8 +16,8 @@ def replay_episode(store_path: str | Path, episode: int, camera: str = "front", 
 
     Returns a report with the largest position / quaternion discrepancy.
     """
-    from qdp.evaluation.demo import caption
-    from qdp.evaluation.video import VideoWriter
+    from qdp.common.video import caption
+    from qdp.common.video import VideoWriter
     from qdp.sim.env import AssemblyEnv
 
     store = DemoStore(store_path)

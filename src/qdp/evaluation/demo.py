@@ -11,17 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from qdp.evaluation.video import VideoWriter, write_json_atomic
+from qdp.common.files import write_json_atomic
 
-
-def caption(frame: np.ndarray, text: str) -> np.ndarray:
-    """Frame with a black caption bar of ``text`` above it."""
-    from PIL import Image, ImageDraw
-
-    H, W, _ = frame.shape
-    bar = Image.new("RGB", (W, 24), (0, 0, 0))
-    ImageDraw.Draw(bar).text((6, 6), text, fill=(255, 255, 255))
-    return np.concatenate([np.asarray(bar), frame], axis=0)
+from qdp.common.video import VideoWriter, caption
 
 
 def run_hardcoded_demo(

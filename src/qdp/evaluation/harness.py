@@ -303,9 +303,9 @@ def summarize(cfg: EvalConfig, episodes: list[dict]) -> dict:
 def record_videos(cfg: EvalConfig, n: int, out_dir: str | Path, camera: str = "front",
                   size: tuple[int, int] = (240, 320)) -> list[Path]:
     """Videos of the first ``n`` roll-outs of repetition 0, captioned with the current query."""
-    from qdp.evaluation.demo import caption
+    from qdp.common.video import caption
     from qdp.evaluation.lockstep import run_lockstep
-    from qdp.evaluation.video import VideoWriter
+    from qdp.common.video import VideoWriter
     from qdp.sim.env import AssemblyEnv
 
     furniture, spec, variants = _scene(cfg)
@@ -363,7 +363,7 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
 
 def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation of one row and write its results JSON to ``out``."""
-    from qdp.evaluation.video import write_json_atomic
+    from qdp.common.files import write_json_atomic
 
     out = Path(out)
     folder = out.with_name(out.stem + ".episodes")

@@ -9,11 +9,11 @@ and its collision body is a stack of boxes turned by the local twist.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from qdp.common.files import write_text_atomic
 from qdp.sim.assets import furniture_mesh_dir
 
 TWIST_ANGLE = np.deg2rad(30.0)
@@ -47,12 +47,7 @@ def write_twisted_obj(src: Path, dst: Path, y0: float, y1: float, angle: float =
             out_lines.append(f"v {c * x + s * z:.7f} {y:.7f} {-s * x + c * z:.7f}")
         elif line.startswith("f "):
             out_lines.append("f " + " ".join(t.split("/")[0] for t in line.split()[1:]))
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=dst.parent, suffix=".obj.tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write("\n".join(out_lines) + "\n")
-    os.replace(tmp, dst)
-    return dst
+    return write_text_atomic(dst, "\n".join(out_lines) + "\n")
 
 
 def variant_mesh(furniture_mesh_folder: str, mesh: str, variant: str, y0: float, y1: float) -> Path:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from qdp.common.files import write_text_atomic
 from qdp.models import EMA
 from qdp.policies.qdp.config import TrainConfig
 from qdp.training.checkpoint import (CheckpointError, load_optim, load_state, load_tensors, read_meta,
@@ -186,9 +187,7 @@ def train(model: TrainableModel, train_ds: Dataset, val_ds: Dataset | None, cfg:
                 "torch_rng": torch.get_rng_state().tolist(), **meta_model, **(extra_meta or {})}
         save_checkpoint(ck_dir / name, meta, model.state_dict(), ema.model.state_dict() if ema else None,
                         opt.state_dict())
-        tmp = latest.with_suffix(".tmp")
-        tmp.write_text(name)
-        tmp.replace(latest)
+        write_text_atomic(latest, name)
 
     bar = None
     if progress:

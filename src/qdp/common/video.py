@@ -1,4 +1,6 @@
-"""MP4 writing that never leaves a half-written file behind."""
+"""Frames and videos: a caption bar, and MP4 writing that never leaves a half-written file behind.
+
+In the lowest room so that data replay, evaluation and the agent demo write videos the same way."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ from pathlib import Path
 
 import imageio.v2 as imageio
 import numpy as np
+from PIL import Image, ImageDraw
 
 
 class VideoWriter:
@@ -49,13 +52,9 @@ class VideoWriter:
             self._tmp.unlink(missing_ok=True)
 
 
-def write_json_atomic(path: str | Path, obj) -> Path:
-    """Write JSON to ``path`` through a temporary file and a rename."""
-    import json
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
-    return path
+def caption(frame: np.ndarray, text: str) -> np.ndarray:
+    """Frame with a black caption bar of ``text`` above it."""
+    H, W, _ = frame.shape
+    bar = Image.new("RGB", (W, 24), (0, 0, 0))
+    ImageDraw.Draw(bar).text((6, 6), text, fill=(255, 255, 255))
+    return np.concatenate([np.asarray(bar), frame], axis=0)
