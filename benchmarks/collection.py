@@ -22,7 +22,8 @@ import numpy as np  # noqa: E402
 
 
 def bare_steps_per_s(n: int = 300) -> float:
-    from qdp.sim.env import AssemblyEnv, rot6d_action
+    from qdp.sim.env import AssemblyEnv
+    from qdp.assembly.transforms import rot6d_action
 
     env = AssemblyEnv(furniture="square_table", randomness="med")
     env.reset(seed=0)

@@ -28,7 +28,8 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from qdp.expert.policy import ExpertPolicy, random_assembly_order, skill_succeeded, task_queries
+    from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
+    from qdp.assembly.predicates import skill_succeeded
     from qdp.policies.qdp import load_qdp
     from qdp.sim.env import AssemblyEnv
 

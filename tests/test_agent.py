@@ -142,7 +142,7 @@ class _GivesUp:
 
     def act(self, obs, query):
         from qdp.assembly.transforms import quat_to_mat
-        from qdp.sim.env import rot6d_action
+        from qdp.assembly.transforms import rot6d_action
 
         return rot6d_action(obs["robot"]["ee_pos"], quat_to_mat(obs["robot"]["ee_quat"]), -1.0)
 

@@ -4,11 +4,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import qdp.sim  # noqa: F401  (registers the environments)
-from qdp.assembly.transforms import rot_z
-from qdp.sim.env import AssemblyEnv, rot6d_action
-from qdp.sim.randomness import DEFAULT_LAYOUT, HIGH_LAYOUTS, LEVELS, layout_ok, sample_layout
 from qdp.assembly import square_table
+from qdp.assembly.transforms import rot6d_action
+from qdp.assembly.transforms import rot_z
+from qdp.sim.env import AssemblyEnv
+from qdp.sim.randomness import DEFAULT_LAYOUT, HIGH_LAYOUTS, LEVELS, layout_ok, sample_layout
+import qdp.sim  # noqa: F401  (registers the environments)
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])
 

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from qdp.assembly import NO_CONTACT, Query, Skill, square_table
+from qdp.assembly.predicates import skill_succeeded
 from qdp.evaluation.rollout import run_task
-from qdp.expert.policy import ExpertPolicy, random_assembly_order, skill_succeeded, task_queries
+from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
 from qdp.policies.base import Policy
 from qdp.sim.env import AssemblyEnv
 

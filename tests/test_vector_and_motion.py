@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from qdp.sim import make_vector_env
-from qdp.sim.env import rot6d_action
+from qdp.assembly.transforms import rot6d_action
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])
 

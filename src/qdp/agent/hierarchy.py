@@ -15,7 +15,7 @@
 
 The episode ends when the planner says ``done``, when it gives no acceptable answer, at the
 query or step budget, or when the simulation goes unstable. Skill success is also judged by the
-simulator's privileged predicates (:func:`qdp.expert.policy.skill_succeeded`) — only for the
+simulator's privileged predicates (:func:`qdp.assembly.predicates.skill_succeeded`) — only for the
 record: neither level sees it.
 """
 
@@ -164,7 +164,7 @@ class HierarchicalAgent:
                     observer: EpisodeObserver | None = None) -> HierarchyEpisode:
         """Reset ``env`` with ``seed`` and run the hierarchy until the episode ends."""
         from qdp.evaluation.rollout import DEFAULT_SKILL_TIMEOUTS
-        from qdp.expert.policy import skill_succeeded
+        from qdp.assembly.predicates import skill_succeeded
         from qdp.planner.evaluation import clear_view
         from qdp.planner.loop import PlannerAnswerError
 

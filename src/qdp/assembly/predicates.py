@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec
+from qdp.assembly.skills import Query, Skill
 from qdp.assembly.transforms import pose_inv, rot_y, wrap_angle, yaw_of
 
 
@@ -194,3 +195,15 @@ def _lowest_point(spec: FurnitureSpec, part: int, T: np.ndarray) -> float:
          for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
     )
     return float((corners @ T.T)[:, 2].min())
+
+
+def skill_succeeded(spec: FurnitureSpec, obs: dict, query: Query) -> bool:
+    """The shared success predicate of a query's skill, judged on the observation."""
+    st = scene_state_from_obs(obs)
+    if query.skill == Skill.STABILIZE:
+        return stabilized(spec, st)
+    if query.skill == Skill.GRASP:
+        return grasped(spec, st, query.part)
+    if query.skill == Skill.INSERT:
+        return inserted(st, query.part, query.contact)
+    return screwed(spec, st, query.part, query.contact)

@@ -177,3 +177,8 @@ def rotation_angle(R: np.ndarray) -> float:
     """Angle (rad) of the rotation ``R`` (geodesic distance to the identity)."""
     c = (np.trace(R) - 1.0) / 2.0
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def rot6d_action(pos, R, grip: float) -> np.ndarray:
+    """Build an absolute ``(10,)`` action from a position, a rotation matrix and a grip."""
+    return np.concatenate([np.asarray(pos, dtype=np.float64), rot6d_from_mat(R), [float(grip)]])

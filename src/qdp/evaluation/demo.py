@@ -65,7 +65,7 @@ def run_hardcoded_demo(
         # still stepped for the pictures only).
         if writer is not None and info["success"]:
             from qdp.scripted.hardcoded import R_DOWN
-            from qdp.sim.env import rot6d_action
+            from qdp.assembly.transforms import rot6d_action
 
             up = obs["robot"]["ee_pos"] + [0.0, -0.08, 0.18]
             for k in range(12):

@@ -73,7 +73,7 @@ def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], ob
     to be applied to it (for recording the states a policy visits).
     """
     from qdp.assembly.predicates import scene_state_from_obs, task_success
-    from qdp.expert.policy import skill_succeeded
+    from qdp.assembly.predicates import skill_succeeded
 
     timeouts = {**DEFAULT_SKILL_TIMEOUTS, **(skill_timeouts or {})}
     n_envs = max(1, min(n_envs, len(seeds)))

@@ -54,10 +54,10 @@ def run_task(env, policy, queries: list[Query], *, seed: int, order: list[tuple[
     """Execute ``queries`` from observation ``obs`` (right after ``env.reset``).
 
     Each skill runs until the policy's own terminal check says done or its time-out, then is
-    judged by the shared predicate (:func:`qdp.expert.policy.skill_succeeded`).
+    judged by the shared predicate (:func:`qdp.assembly.predicates.skill_succeeded`).
     Returns the result and the last observation.
     """
-    from qdp.expert.policy import skill_succeeded
+    from qdp.assembly.predicates import skill_succeeded
 
     spec = env.unwrapped.furniture
     timeouts = {**DEFAULT_SKILL_TIMEOUTS, **(skill_timeouts or {})}

@@ -130,7 +130,7 @@ class SkillMachine:
         return self._reached(obs) or self._timed_out()
 
     def _command(self, obs: dict) -> np.ndarray:
-        from qdp.sim.env import rot6d_action
+        from qdp.assembly.transforms import rot6d_action
 
         g = self.goal
         if self.cmd_pos is None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from qdp.assembly import predicates as P
 from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
 from qdp.expert.fsm import ExpertConfig, Grasp, Insert, Screw, SkillMachine, Stabilize
@@ -65,18 +64,6 @@ def task_queries(spec: FurnitureSpec, order: list[tuple[int, int]], stabilize: b
     for leg, hole in order:
         out += [Query(Skill.GRASP, leg, NO_CONTACT), Query(Skill.INSERT, leg, hole), Query(Skill.SCREW, leg, hole)]
     return out
-
-
-def skill_succeeded(spec: FurnitureSpec, obs: dict, query: Query) -> bool:
-    """The shared success predicate of a query's skill, judged on the observation."""
-    st = P.scene_state_from_obs(obs)
-    if query.skill == Skill.STABILIZE:
-        return P.stabilized(spec, st)
-    if query.skill == Skill.GRASP:
-        return P.grasped(spec, st, query.part)
-    if query.skill == Skill.INSERT:
-        return P.inserted(st, query.part, query.contact)
-    return P.screwed(spec, st, query.part, query.contact)
 
 
 class ExpertPolicy:

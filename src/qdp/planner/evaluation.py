@@ -113,7 +113,7 @@ def classify(q: Query | None, correct: set[Query], done: bool) -> str:
 # ===================================================================== perturbations
 def _hold(env, obs: dict, steps: int) -> dict:
     from qdp.assembly.transforms import quat_to_mat
-    from qdp.sim.env import rot6d_action
+    from qdp.assembly.transforms import rot6d_action
 
     a = rot6d_action(obs["robot"]["ee_pos"], quat_to_mat(obs["robot"]["ee_quat"]), -1.0)
     for _ in range(steps):
@@ -127,7 +127,7 @@ def clear_view(env, obs: dict, steps: int = 15, lateral: bool = False) -> dict:
     with ``lateral``, over the robot's base side to ``(0.35, 0.0, 0.30)``. ``steps`` control
     steps per leg of the motion. Not used while a leg is held (the grasp skill lifts it)."""
     from qdp.assembly.transforms import quat_to_mat
-    from qdp.sim.env import rot6d_action
+    from qdp.assembly.transforms import rot6d_action
 
     R = quat_to_mat(obs["robot"]["ee_quat"])
     p0 = np.asarray(obs["robot"]["ee_pos"], dtype=float)

@@ -85,7 +85,7 @@ class ChunkPolicy:
         return self.act_batch([obs], [query], [0])[0]
 
     def done(self, obs: dict, query: Query, env: int = 0) -> bool:
-        from qdp.expert.policy import skill_succeeded
+        from qdp.assembly.predicates import skill_succeeded
 
         s = self.slots[env]
         if s["query"] != query:

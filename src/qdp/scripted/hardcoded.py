@@ -15,7 +15,7 @@ import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.transforms import make_pose, quat_to_mat, rot_z, wrap_angle, yaw_of
-from qdp.sim.env import rot6d_action
+from qdp.assembly.transforms import rot6d_action
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z axis pointing down, fingers closing along world y
 GRASP_ABOVE_ORIGIN = 0.015  # m: tool centre above the leg frame's origin when grasping

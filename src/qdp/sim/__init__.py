@@ -7,7 +7,7 @@ Importing this package registers the gymnasium environments ``qdp/SquareTable-v0
 import gymnasium as _gym
 
 from qdp.sim.core import AssemblySim, SimConfig, SimulationUnstable
-from qdp.sim.env import AssemblyEnv, rot6d_action
+from qdp.sim.env import AssemblyEnv
 from qdp.sim.vector import make_vector_env
 
 _IDS = {"qdp/SquareTable-v0": "square_table", "qdp/OneLeg-v0": "one_leg"}
@@ -20,4 +20,4 @@ for _id, _furniture in _IDS.items():
             disable_env_checker=True,
         )
 
-__all__ = ["AssemblySim", "SimConfig", "SimulationUnstable", "AssemblyEnv", "rot6d_action", "make_vector_env"]
+__all__ = ["AssemblySim", "SimConfig", "SimulationUnstable", "AssemblyEnv", "make_vector_env"]

@@ -35,7 +35,7 @@ from gymnasium import spaces
 
 from qdp.assembly import predicates as P
 from qdp.assembly.transforms import (
-    mat_from_rot6d, mat_to_quat, quat_normalize, quat_to_mat, rot6d_from_mat,
+    mat_from_rot6d, mat_to_quat, quat_normalize, quat_to_mat,
 )
 from qdp.sim.cameras import CameraFrame, CameraRig
 from qdp.sim.core import AssemblySim, SimConfig, SimulationUnstable, resting_pose
@@ -359,8 +359,3 @@ def _rot6d_to_mat(r6: np.ndarray) -> np.ndarray:
         [ay, by, az * bx - ax * bz],
         [az, bz, ax * by - ay * bx],
     ])
-
-
-def rot6d_action(pos, R, grip: float) -> np.ndarray:
-    """Build an absolute ``(10,)`` action from a position, a rotation matrix and a grip."""
-    return np.concatenate([np.asarray(pos, dtype=np.float64), rot6d_from_mat(R), [float(grip)]])
