@@ -78,7 +78,7 @@ def main() -> int:
     from qdp.perception.rendered import RenderedCloud
     from qdp.perception.synthetic import SyntheticCloud
     from qdp.policies.qdp.datasets import store_furniture
-    from qdp.policies.qdp.io import load_model
+    from qdp.policies.registry import load_model
     from qdp.policies.qdp.states import ee_state, queried_targets
     from qdp.sim.env import AssemblyEnv
 

@@ -29,8 +29,9 @@ import numpy as np  # noqa: E402
 
 import qdp  # noqa: E402
 from qdp.common.files import write_json_atomic  # noqa: E402
-from qdp.scripted.hardcoded import HardcodedScrewMotion  # noqa: E402
 from qdp.sim.env import AssemblyEnv  # noqa: E402
+
+from _hardcoded_motion import HardcodedScrewMotion  # noqa: E402  (beside this script)
 
 PHASES = {
     "pregrasp": "free_motion", "descend": "free_motion",

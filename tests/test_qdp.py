@@ -11,7 +11,7 @@ import torch
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
 from qdp.models import EMA, ConditionalUnet1D, Normalizer, PointNet
 from qdp.policies.qdp.config import get_preset, override
-from qdp.policies.qdp.io import load_model
+from qdp.policies.registry import load_model
 from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig, load_qdp
 from qdp.policies.qdp.states import leg_swing, part_rotation
 from qdp.training.checkpoint import CheckpointError

@@ -33,16 +33,6 @@ def test_vector_env_rejects_zero_workers():
         make_vector_env(0)
 
 
-def test_hardcoded_motion_grasps_inserts_and_screws_a_leg_until_assembled():
-    from qdp.evaluation.demo import run_hardcoded_demo
-
-    summary = run_hardcoded_demo("/tmp/qdp-test-demo", seed=0, video=False)
-    assert summary["success"], summary
-    assert summary["assembled"] == {"leg4": "hole3"}
-    assert summary["inserted_at_step"] is not None and summary["inserted_at_step"] < 120
-    assert not summary["sim_unstable"]
-
-
 def test_demo_command_runs_the_hierarchy_and_writes_a_video_and_a_summary(tmp_path):
     out = tmp_path / "demo"
     proc = subprocess.run(

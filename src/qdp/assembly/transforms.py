@@ -43,11 +43,6 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """Rotation matrix ``(..., 3, 3)`` from quaternion ``(..., 4)`` (w, x, y, z)."""
     w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
@@ -87,17 +82,6 @@ def axis_angle_to_quat(axis: np.ndarray, angle: float) -> np.ndarray:
     axis = np.asarray(axis, dtype=np.float64)
     axis = axis / max(np.linalg.norm(axis), _EPS)
     return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
-
-
-def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
-    """Rotation vector ``(3,)`` (axis times angle in [0, pi]) of a unit quaternion."""
-    q = quat_normalize(q)
-    if q[0] < 0:
-        q = -q
-    s = np.linalg.norm(q[1:])
-    if s < 1e-9:
-        return 2.0 * q[1:]
-    return q[1:] / s * 2.0 * np.arctan2(s, q[0])
 
 
 def rot_x(a: float) -> np.ndarray:

@@ -10,8 +10,6 @@ the segmentation.
 
 from __future__ import annotations
 
-import numpy as np
-
 from qdp.perception.fusion import RGBDFrame
 from qdp.perception.realrig import PipelineConfig, preprocess
 from qdp.perception.types import PointCloud
@@ -75,13 +73,3 @@ class RenderedCloud:
         frames = frames_from_env(self.env, self.cameras)
         cloud, self.last_stats = preprocess(frames, self.config, self.n_points, return_stats=True)
         return cloud
-
-
-def labels_of_points(points: np.ndarray, reference: PointCloud) -> np.ndarray:
-    """Label of each of ``points (N, 3)`` by its nearest neighbour in ``reference``."""
-    import torch
-
-    a = torch.as_tensor(points, dtype=torch.float32)
-    b = torch.as_tensor(reference.points)
-    idx = torch.cat([torch.cdist(a[s:s + 4096], b).argmin(1) for s in range(0, len(a), 4096)])
-    return reference.labels[idx.numpy()]

@@ -210,7 +210,3 @@ class DecoderDataset(Dataset):
 
         c, a = features(cfg, torch.from_numpy(self.cond), torch.from_numpy(self.action))
         return {"cond": Normalizer.fit(c.numpy()), "action": Normalizer.fit(a.numpy())}
-
-
-def to_torch(batch: dict, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
-    return {k: torch.as_tensor(v).to(device) for k, v in batch.items()}

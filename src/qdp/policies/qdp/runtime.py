@@ -444,7 +444,7 @@ def _clip_width(obs: dict) -> dict:
 
 def load_qdp(furniture: FurnitureSpec | str, decoder_dirs: dict, encoder_dir: str | Path | None = None, **kw) -> QdpPolicy:
     """Build a :class:`QdpPolicy` from exported model folders (``{skill: path}``, encoder path or None)."""
-    from qdp.policies.qdp.io import load_model
+    from qdp.policies.registry import load_model
 
     decs = {Skill.parse(k): load_model(p, SkillDecoder.kind) for k, p in decoder_dirs.items()}
     enc = load_model(encoder_dir, QueryCentricEncoder.kind) if encoder_dir is not None else None

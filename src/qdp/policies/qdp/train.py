@@ -81,7 +81,7 @@ def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, t
     spec = store_furniture(store)
     init_model = None
     if init is not None:
-        from qdp.policies.qdp.io import load_model
+        from qdp.policies.registry import load_model
 
         init_model = load_model(init, QueryCentricEncoder.kind)
         cfg = init_model.cfg

@@ -3,8 +3,8 @@
 It plays a fixed sequence of timed segments -- pre-grasp, descend, close, lift, carry over
 the hole, lower onto the thread entry, then screw cycles (grasp, turn 95 degrees while pressing
 down, release, turn back) -- whose targets are computed from the privileged part poses when
-each segment starts. It has no error checks or thresholds: it is the simulator's smoke test
-and the main job's motion until learned policies replace it, not an expert.
+each segment starts. It has no error checks or thresholds: it is not an expert, only a fixed, repeatable load for
+``sim_speed.py`` (which imports it from beside itself; it uses public qdp APIs only).
 """
 
 from __future__ import annotations
@@ -14,8 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec
-from qdp.assembly.transforms import make_pose, quat_to_mat, rot_z, wrap_angle, yaw_of
-from qdp.assembly.transforms import rot6d_action
+from qdp.assembly.transforms import make_pose, quat_to_mat, rot6d_action, rot_z, wrap_angle, yaw_of
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z axis pointing down, fingers closing along world y
 GRASP_ABOVE_ORIGIN = 0.015  # m: tool centre above the leg frame's origin when grasping
