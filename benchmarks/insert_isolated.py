@@ -30,7 +30,7 @@ def main() -> int:
     torch.set_num_threads(1)
     from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
     from qdp.assembly.predicates import skill_succeeded
-    from qdp.policies.qdp import load_qdp
+    from qdp.policies.qdp.runtime import load_qdp
     from qdp.sim.env import AssemblyEnv
 
     env = AssemblyEnv(furniture="one_leg", randomness="med")

@@ -22,7 +22,7 @@ def test_manifest_matches_the_shipped_weights():
 
 
 def test_shipped_low_level_runs_a_stabilize_chunk_in_the_simulator(one_leg_env):
-    from qdp.policies.qdp import load_qdp
+    from qdp.policies.qdp.runtime import load_qdp
 
     pol = load_qdp("one_leg", {s: ROOT / f"decoder_{s}" for s in SKILLS}, ROOT / "encoder")
     obs, _ = one_leg_env.reset(seed=3)

@@ -22,9 +22,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from qdp.common.files import write_text_atomic
 from qdp.models import EMA
-from qdp.policies.qdp.config import TrainConfig
 from qdp.training.checkpoint import (CheckpointError, load_optim, load_state, load_tensors, read_meta,
                                      save_checkpoint)
+from qdp.training.config import TrainConfig
 from qdp.training.metrics import default_sinks
 
 

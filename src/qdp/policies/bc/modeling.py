@@ -13,8 +13,8 @@ from torch import nn
 
 from qdp.models import Normalizer, PointNet
 from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel
-from qdp.policies.qdp.config import TrainConfig
 from qdp.policies.qdp.states import EE_DIM
+from qdp.training.config import TrainConfig
 
 ACTION_DIM = 10
 

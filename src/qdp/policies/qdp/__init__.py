@@ -1,9 +1,6 @@
-"""QDP's low level: the query-centric encoder, the per-skill diffusion decoders and their runtime."""
+"""QDP's low level: the query-centric encoder, the per-skill diffusion decoders and their runtime.
 
-from qdp.policies.qdp.config import PRESETS, DecoderConfig, EncoderConfig, TrainConfig, get_preset
-from qdp.policies.qdp.decoder import SkillDecoder
-from qdp.policies.qdp.encoder import QueryCentricEncoder
-from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig, load_qdp
-
-__all__ = ["PRESETS", "DecoderConfig", "EncoderConfig", "TrainConfig", "get_preset", "SkillDecoder",
-           "QueryCentricEncoder", "QdpPolicy", "TerminalConfig", "load_qdp"]
+Light on purpose: importing a sub-module (``config``, ``states``) loads only what it needs. The
+parts live in ``config`` (model configurations and presets), ``encoder``, ``decoder``, ``runtime``
+(``QdpPolicy``, ``load_qdp``), ``refine``, ``datasets`` and ``train``.
+"""

@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
+from qdp.training.config import TrainConfig
+
 
 @dataclass
 class EncoderConfig:
@@ -99,28 +101,6 @@ class DecoderConfig:
     held_offset_std: tuple[float, float] = (0.0, 0.0)
     held_offset_max: float = 0.012
     held_offset_prob: float = 0.5
-
-
-@dataclass
-class TrainConfig:
-    """The one training loop's settings (AdamW + cosine schedule with warm-up + EMA)."""
-
-    steps: int = 3000
-    batch_size: int = 128
-    lr: float = 1e-3
-    weight_decay: float = 1e-6
-    warmup_steps: int = 200
-    ema: bool = True
-    ema_power: float = 0.75
-    val_every: int = 500
-    val_batches: int = 8
-    checkpoint_every: int = 1000
-    log_every: int = 50
-    seed: int = 0
-    device: str = "auto"
-    num_workers: int = 0
-    val_ratio: float = 0.05
-    threads: int | None = None
 
 
 @dataclass

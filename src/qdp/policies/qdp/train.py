@@ -10,10 +10,11 @@ from torch.utils.data import Dataset
 from qdp.assembly.skills import Skill
 from qdp.data.sampler import split_episodes
 from qdp.data.store import DemoStore
-from qdp.policies.qdp.config import DecoderConfig, EncoderConfig, TrainConfig
+from qdp.policies.qdp.config import DecoderConfig, EncoderConfig
 from qdp.policies.qdp.datasets import DecoderDataset, EncoderDataset, store_furniture
 from qdp.policies.qdp.decoder import SkillDecoder
 from qdp.policies.qdp.encoder import QueryCentricEncoder
+from qdp.training.config import TrainConfig
 from qdp.training.loop import TrainResult, train
 
 
