@@ -26,7 +26,7 @@ def tiny_root(small_store, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def onp_store(tiny_root, tmp_path_factory):
-    from qdp.policies.qdp.onpolicy import StateCollectConfig, collect_states
+    from qdp.evaluation.onpolicy import StateCollectConfig, collect_states
 
     cfg = StateCollectConfig(policy_dir=str(tiny_root), randomness="low", episodes=2, seed=500, envs=2, workers=1)
     path = tmp_path_factory.mktemp("onp") / "states.zarr"
@@ -36,7 +36,7 @@ def onp_store(tiny_root, tmp_path_factory):
 
 def test_collected_states_are_the_learned_policys_steps_after_the_expert_prefix(onp_store):
     from qdp.expert.policy import random_assembly_order, task_queries
-    from qdp.policies.qdp.onpolicy import prefix_length
+    from qdp.evaluation.onpolicy import prefix_length
     from qdp.sim.env import AssemblyEnv
 
     cfg, path, summary = onp_store
@@ -64,7 +64,7 @@ def test_collected_states_are_the_learned_policys_steps_after_the_expert_prefix(
 def test_collection_resumes_and_refuses_another_policy(onp_store, tiny_root):
     from dataclasses import replace
 
-    from qdp.policies.qdp.onpolicy import collect_states
+    from qdp.evaluation.onpolicy import collect_states
 
     cfg, path, _ = onp_store
     again = collect_states(cfg, path, progress=False)

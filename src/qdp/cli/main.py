@@ -75,7 +75,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_collect_states(args: argparse.Namespace) -> int:
-    from qdp.policies.qdp.onpolicy import StateCollectConfig, collect_states
+    from qdp.evaluation.onpolicy import StateCollectConfig, collect_states
 
     cfg = StateCollectConfig(policy_dir=args.policy_dir, encoder_dir=args.encoder_dir, furniture=args.furniture,
                              randomness=args.randomness, episodes=args.episodes, seed=args.seed, envs=args.envs,

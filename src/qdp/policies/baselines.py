@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from qdp.data.sources import check_demonstrations
 from qdp.data.store import DemoStore
 from qdp.policies.cloud_data import CloudChunkDataset
 from qdp.policies.qdp.datasets import store_furniture
@@ -28,8 +29,6 @@ def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg
     from qdp.perception.synthetic import SyntheticCloud
     from qdp.policies.bc.modeling import BcModel
     from qdp.policies.dp3.modeling import Dp3Model
-
-    from qdp.policies.qdp.onpolicy import check_demonstrations
 
     store = DemoStore(store_path)
     check_demonstrations(store)

@@ -9,6 +9,7 @@ from torch.utils.data import Dataset
 
 from qdp.assembly.skills import Skill
 from qdp.data.sampler import split_episodes
+from qdp.data.sources import check_demonstrations
 from qdp.data.store import DemoStore
 from qdp.policies.qdp.config import DecoderConfig, EncoderConfig
 from qdp.policies.qdp.datasets import DecoderDataset, EncoderDataset, store_furniture
@@ -66,7 +67,7 @@ def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, t
                   extra_bound: float = 1.5) -> TrainResult:
     """Train the encoder on ``store_path``'s demonstrations (synthetic clouds of the stored poses).
 
-    ``extra_stores``: stores of on-policy states (:mod:`qdp.policies.qdp.onpolicy`) mixed in so
+    ``extra_stores``: stores of on-policy states (:mod:`qdp.evaluation.onpolicy`) mixed in so
     that a fraction ``extra_fraction`` of the training samples comes from them (their own
     episodes split for validation likewise; validation reports both sets together). Their steps
     whose normalised targets leave ``[-extra_bound, extra_bound]`` are dropped
@@ -132,8 +133,6 @@ def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, t
 
 def train_decoder(store_path: str | Path, skill: str | int, out: str | Path, cfg: DecoderConfig, tcfg: TrainConfig, *,
                   resume: bool = True, progress: bool = True) -> TrainResult:
-    from qdp.policies.qdp.onpolicy import check_demonstrations
-
     store = DemoStore(store_path)
     check_demonstrations(store)
     spec = store_furniture(store)

@@ -16,7 +16,9 @@ uniformly from ``0 .. len(queries) - 1`` with the episode's seed; those steps ar
 then the learned policy takes over: every skill gets its share of on-policy states.
 
 The actions in such a store are the learned policy's, not demonstrations: the decoders' training
-refuses it (``source: onpolicy`` in its attributes).
+refuses it (``source: onpolicy`` in its attributes, :func:`qdp.data.sources.check_demonstrations`).
+It lives in ``evaluation`` because it is a roll-out of the learned policy (the harness's
+policies, lockstep stepping) whose steps are recorded; ``data`` sits below and may not import it.
 """
 
 from __future__ import annotations
@@ -29,7 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
-ONPOLICY_SOURCE = "onpolicy"
+from qdp.assembly.furniture import get_furniture
+from qdp.data.collect import append_row, empty_rows
+from qdp.data.sources import ONPOLICY_SOURCE
+from qdp.data.store import DemoStore, DemoWriter, StoreError
+from qdp.evaluation.harness import EvalConfig, make_policy_factory
+from qdp.evaluation.lockstep import default_setup, run_lockstep
+from qdp.evaluation.rollout import run_task
+from qdp.expert.policy import ExpertPolicy
+from qdp.sim.env import AssemblyEnv
 
 
 @dataclass(frozen=True)
@@ -70,10 +80,6 @@ def prefix_length(seed: int, n_queries: int) -> int:
 
 
 def _setup(cfg: StateCollectConfig, prefixes: dict[int, int]):
-    from qdp.evaluation.lockstep import default_setup
-    from qdp.evaluation.rollout import run_task
-    from qdp.expert.policy import ExpertPolicy
-
     def setup(env, seed):
         obs, queries, order = default_setup(env, seed)
         k = prefix_length(seed, len(queries)) if cfg.expert_prefix else 0
@@ -89,12 +95,6 @@ def _setup(cfg: StateCollectConfig, prefixes: dict[int, int]):
 def collect_chunk(cfg: StateCollectConfig, seeds: list[int]) -> list[tuple[dict[str, np.ndarray], dict]]:
     """Roll the learned policy out on ``seeds``; per episode ``(steps, info)`` as the store wants them."""
     import torch
-
-    from qdp.data.collect import append_row, empty_rows
-    from qdp.evaluation.harness import EvalConfig, make_policy_factory
-    from qdp.assembly.furniture import get_furniture
-    from qdp.evaluation.lockstep import run_lockstep
-    from qdp.sim.env import AssemblyEnv
 
     torch.set_num_threads(1)
     ecfg = EvalConfig(policy="qdp", policy_dir=cfg.policy_dir, encoder_dir=cfg.encoder_dir, furniture=cfg.furniture,
@@ -138,9 +138,6 @@ def collect_states(cfg: StateCollectConfig, out: str | Path, progress: bool = Tr
     attempted but not stored. Returns a summary (episodes stored, steps, wall time, the learned
     skills' outcomes in this run).
     """
-    from qdp.data.store import DemoStore, DemoWriter, StoreError
-    from qdp.sim.env import AssemblyEnv
-
     probe = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness)
     spec = probe.furniture
     header = {
@@ -206,11 +203,3 @@ def collect_states(cfg: StateCollectConfig, out: str | Path, progress: bool = Tr
             "wall_time_s": round(wall, 1),
             "learned_skills_this_run": {k: {"successes": v[0], "attempts": v[1]} for k, v in stats["skills"].items()},
             "config": asdict(cfg)}
-
-
-def check_demonstrations(store) -> None:
-    """Refuse an on-policy store where demonstrations are needed (its actions are the learner's)."""
-    if store.attrs.get("source") == ONPOLICY_SOURCE:
-        raise ValueError(f"{store.path} holds on-policy states of a learned policy (qdp collect-states), not "
-                         f"demonstrations: its actions must not be imitated. Train decoders and baselines on a "
-                         f"store of qdp collect; use this one with qdp train encoder --extra-store")
