@@ -13,7 +13,7 @@ import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.skills import Query, Skill
-from qdp.assembly.transforms import pose_inv, rot_y, wrap_angle, yaw_of
+from qdp.assembly.transforms import make_pose, pose_inv, rot_y, wrap_angle, yaw_of
 
 
 @dataclass
@@ -41,8 +41,6 @@ class SceneState:
 
 def scene_state_from_obs(obs: dict) -> SceneState:
     """The predicates' view of an environment observation (its privileged entries)."""
-    from qdp.assembly.transforms import make_pose
-
     parts = np.asarray(obs["parts"])
     target = np.asarray(obs["stabilize_target"])
     return SceneState(

@@ -6,7 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
+from qdp.assembly.transforms import mat_to_quat
+from qdp.common.video import VideoWriter, caption
 from qdp.data.store import DemoStore
+from qdp.sim.env import AssemblyEnv
 
 
 def replay_episode(store_path: str | Path, episode: int, camera: str = "front", out: str | Path | None = None,
@@ -16,10 +19,6 @@ def replay_episode(store_path: str | Path, episode: int, camera: str = "front", 
 
     Returns a report with the largest position / quaternion discrepancy.
     """
-    from qdp.common.video import caption
-    from qdp.common.video import VideoWriter
-    from qdp.sim.env import AssemblyEnv
-
     store = DemoStore(store_path)
     sl = store.episode_slice(episode)
     states = store.step_array("sim_state", sl)
@@ -37,7 +36,6 @@ def replay_episode(store_path: str | Path, episode: int, camera: str = "front", 
         for t in range(len(states)):
             env.set_state(states[t])
             p = env.sim.part_poses()
-            from qdp.assembly.transforms import mat_to_quat
 
             q = np.array([mat_to_quat(T[:3, :3]) for T in p])
             rec_q = poses[t, :, 3:7] * np.sign(np.sum(poses[t, :, 3:7] * q, axis=1, keepdims=True))

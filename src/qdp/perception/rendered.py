@@ -11,7 +11,8 @@ the segmentation.
 from __future__ import annotations
 
 from qdp.perception.fusion import RGBDFrame
-from qdp.perception.realrig import PipelineConfig, preprocess
+from qdp.perception.realrig import PipelineConfig, PlaneConfig, preprocess
+from qdp.perception.synthetic import scene_box
 from qdp.perception.types import PointCloud
 
 STATIC_CAMERAS = ("front", "rear", "left", "right")
@@ -21,9 +22,6 @@ def simulation_pipeline(n_points: int = 4096, remove_plane: bool = False, **over
     """Pipeline settings for simulated cameras: the scene box of
     :func:`qdp.perception.synthetic.scene_box`, 5 mm voxels, no ground-plane removal by
     default (the synthetic clouds keep the table), outlier removal, FPS to ``n_points``."""
-    from qdp.perception.realrig import PlaneConfig
-    from qdp.perception.synthetic import scene_box
-
     lo, hi = scene_box()
     kw = dict(crop_min=tuple(lo), crop_max=tuple(hi), n_points=n_points, plane=PlaneConfig(remove=remove_plane))
     kw.update(overrides)

@@ -6,7 +6,10 @@ from pathlib import Path
 
 from qdp.data.sources import check_demonstrations
 from qdp.data.store import DemoStore
+from qdp.perception.synthetic import SyntheticCloud
+from qdp.policies.bc.modeling import BC_PRESETS, BcModel
 from qdp.policies.cloud_data import CloudChunkDataset
+from qdp.policies.dp3.modeling import DP3_PRESETS, Dp3Model
 from qdp.policies.qdp.datasets import store_furniture
 from qdp.policies.qdp.train import _split, cloud_augment
 from qdp.training.loop import TrainResult, train
@@ -14,22 +17,14 @@ from qdp.training.loop import TrainResult, train
 
 def presets(kind: str) -> dict:
     if kind == "bc":
-        from qdp.policies.bc.modeling import BC_PRESETS
-
         return BC_PRESETS
     if kind == "dp3":
-        from qdp.policies.dp3.modeling import DP3_PRESETS
-
         return DP3_PRESETS
     raise ValueError(f"unknown baseline {kind!r}; choose bc or dp3")
 
 
 def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg, *, resume: bool = True,
                    progress: bool = True) -> TrainResult:
-    from qdp.perception.synthetic import SyntheticCloud
-    from qdp.policies.bc.modeling import BcModel
-    from qdp.policies.dp3.modeling import Dp3Model
-
     store = DemoStore(store_path)
     check_demonstrations(store)
     spec = store_furniture(store)

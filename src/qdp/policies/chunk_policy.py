@@ -14,9 +14,11 @@ import numpy as np
 import torch
 
 from qdp.assembly.furniture import FurnitureSpec, get_furniture
+from qdp.assembly.predicates import skill_succeeded
 from qdp.assembly.skills import Query, Skill
+from qdp.perception.synthetic import SyntheticCloud
 from qdp.policies.cloud_data import agent_state
-from qdp.policies.qdp.states import ee_state
+from qdp.policies.qdp.states import clip_gripper_width, ee_state
 
 
 class ChunkPolicy:
@@ -26,8 +28,6 @@ class ChunkPolicy:
         self.model = model.eval().to(device)
         self.cfg = model.cfg
         if cloud_source is None:
-            from qdp.perception.synthetic import SyntheticCloud
-
             cloud_source = SyntheticCloud(self.spec, n_points=self.cfg.n_points, table=self.cfg.table, seed=seed)
         self.cloud_source = cloud_source
         self.device = torch.device(device)
@@ -49,8 +49,6 @@ class ChunkPolicy:
         self.slots[env] = self._slot()
 
     def act_batch(self, obs_list: list[dict], queries: list[Query], envs: list[int] | None = None) -> np.ndarray:
-        from qdp.policies.qdp.runtime import _clip_width
-
         envs = list(range(len(obs_list))) if envs is None else list(envs)
         due = []
         for b, (e, o, q) in enumerate(zip(envs, obs_list, queries)):
@@ -67,7 +65,7 @@ class ChunkPolicy:
             if not s["queue"]:
                 due.append(b)
         if due:
-            pts = np.stack([np.asarray(self.cloud_source.cloud(_clip_width(obs_list[b])).points, np.float32) for b in due])
+            pts = np.stack([np.asarray(self.cloud_source.cloud(clip_gripper_width(obs_list[b])).points, np.float32) for b in due])
             agent = np.stack([np.stack(self.slots[envs[b]]["hist"]) for b in due])
             chunk = self.model.predict(torch.from_numpy(pts).to(self.device),
                                        torch.as_tensor(agent, dtype=torch.float32, device=self.device),
@@ -85,8 +83,6 @@ class ChunkPolicy:
         return self.act_batch([obs], [query], [0])[0]
 
     def done(self, obs: dict, query: Query, env: int = 0) -> bool:
-        from qdp.assembly.predicates import skill_succeeded
-
         s = self.slots[env]
         if s["query"] != query:
             return False

@@ -19,6 +19,7 @@ from qdp.assembly.skills import Skill
 from qdp.data.sampler import segments, window_indices
 from qdp.data.store import DemoStore
 from qdp.models import Normalizer
+from qdp.policies.qdp.config import from_dict
 from qdp.policies.qdp.datasets import store_furniture
 from qdp.policies.qdp.states import EE_DIM, ee_state
 
@@ -103,8 +104,6 @@ class CloudChunkModel(torch.nn.Module):
 
     @classmethod
     def from_meta(cls, meta: dict):
-        from qdp.policies.qdp.config import from_dict
-
         return cls(from_dict(cls.config_cls, meta["config"]),
                    {k: Normalizer.from_state_dict(v) for k, v in meta["normalizers"].items()})
 

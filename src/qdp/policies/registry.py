@@ -4,15 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from qdp.policies.bc.modeling import BcModel
+from qdp.policies.dp3.modeling import Dp3Model
+from qdp.policies.qdp.decoder import SkillDecoder
+from qdp.policies.qdp.encoder import QueryCentricEncoder
 from qdp.training.checkpoint import CheckpointError, load_state, load_tensors, read_meta
 
 
 def model_kinds() -> dict:
-    from qdp.policies.bc.modeling import BcModel
-    from qdp.policies.dp3.modeling import Dp3Model
-    from qdp.policies.qdp.decoder import SkillDecoder
-    from qdp.policies.qdp.encoder import QueryCentricEncoder
-
     return {c.kind: c for c in (QueryCentricEncoder, SkillDecoder, BcModel, Dp3Model)}
 
 

@@ -35,11 +35,11 @@ from gymnasium import spaces
 
 from qdp.assembly import predicates as P
 from qdp.assembly.transforms import (
-    mat_from_rot6d, mat_to_quat, quat_normalize, quat_to_mat,
+    make_pose, mat_from_rot6d, mat_to_quat, quat_normalize, quat_to_mat, rot_z,
 )
 from qdp.sim.cameras import CameraFrame, CameraRig
 from qdp.sim.core import AssemblySim, SimConfig, SimulationUnstable, resting_pose
-from qdp.sim.randomness import sample_layout
+from qdp.sim.randomness import level, sample_layout
 from qdp.sim.scene import DEFAULT_CAMERAS, WRIST_CAMERA
 
 WORKSPACE_LIMITS = np.array([[0.20, 0.80], [-0.45, 0.45], [0.0, 0.50]])  # m, world x/y/z
@@ -85,7 +85,6 @@ class AssemblyEnv(gym.Env):
             raise ValueError(f"unknown action_mode {action_mode!r}; choose 'absolute' or 'delta'")
         if rotation not in ("rot6d", "quat"):
             raise ValueError(f"unknown rotation {rotation!r}; choose 'rot6d' or 'quat'")
-        from qdp.sim.randomness import level
 
         level(randomness)  # validates the name
         for c in cameras:
@@ -318,8 +317,6 @@ class AssemblyEnv(gym.Env):
         neither touched by a finger nor screwed into the tabletop is moved by a uniform
         ``+-pos`` (m) in x and y and turned by ``+-yaw`` (rad) about the vertical; legs engaged
         in the tabletop move with it."""
-        from qdp.assembly.transforms import make_pose, rot_z
-
         sim = self.sim
         touched = sim.finger_contacts().any(axis=1)
         engaged = set(int(i) for i in sim.threads.engaged if i >= 0)

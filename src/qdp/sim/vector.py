@@ -11,10 +11,10 @@ from functools import partial
 
 import gymnasium as gym
 
+from qdp.sim.env import AssemblyEnv
+
 
 def _make(kwargs: dict) -> gym.Env:
-    from qdp.sim.env import AssemblyEnv
-
     return AssemblyEnv(**kwargs)
 
 

@@ -22,6 +22,7 @@ from qdp.assembly.skills import Skill
 from qdp.data.sampler import segments, window_indices
 from qdp.data.store import DemoStore
 from qdp.models import Normalizer
+from qdp.policies.qdp.decoder import features
 from qdp.policies.qdp.states import condition_vector, ee_state, part_rotation, queried_targets
 
 
@@ -206,7 +207,6 @@ class DecoderDataset(Dataset):
         """Statistics of what the decoder's network sees (:func:`~qdp.policies.qdp.decoder.features`)."""
         if cfg is None:
             return {"cond": Normalizer.fit(self.cond), "action": Normalizer.fit(self.action)}
-        from qdp.policies.qdp.decoder import features
 
         c, a = features(cfg, torch.from_numpy(self.cond), torch.from_numpy(self.action))
         return {"cond": Normalizer.fit(c.numpy()), "action": Normalizer.fit(a.numpy())}

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import ConditionalUnet1D, Normalizer
-from qdp.models.diffusion import ddim_sample_unet, make_schedulers
+from qdp.models.diffusion import TracedUnet, ddim_sample_unet, make_schedulers
 from qdp.policies.qdp.config import DecoderConfig, from_dict
 from qdp.policies.qdp.states import EE_DIM, rot_dim
 
@@ -109,8 +109,6 @@ class SkillDecoder(nn.Module):
     def use_jit(self, on: bool = True) -> "SkillDecoder":
         """Sample with the U-Net traced and frozen by TorchScript (:class:`~qdp.models.diffusion.TracedUnet`,
         traced once per batch size on first use); off: the eager network. Inference only."""
-        from qdp.models.diffusion import TracedUnet
-
         self._traced = TracedUnet(self.net) if on else None
         return self
 

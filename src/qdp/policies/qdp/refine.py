@@ -29,9 +29,11 @@ import numpy as np
 import torch
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind
+from qdp.assembly.skills import Skill
 from qdp.assembly.transforms import mat_to_quat, quat_to_mat
 from qdp.perception.registration import DEFAULT_RADII, SurfaceGrid, icp_grid, rot_about
-from qdp.perception.synthetic import canonical_part_points
+from qdp.perception.synthetic import (CANONICAL_POINTS, _cached, _file_tag, canonical_part_points, gripper_geometry,
+                                      load_obj, part_mesh, sample_surface)
 from qdp.policies.qdp.states import folded_heading, leg_swing
 
 _RX90 = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # body y -> world z
@@ -84,8 +86,6 @@ def refine_config(name: str | None) -> RefineConfig | None:
 @lru_cache(maxsize=32)
 def part_grid(furniture: str, part: str, voxel: float, margin: float) -> SurfaceGrid:
     """The surface grid of a furniture part's nominal mesh (built once, cached on disk)."""
-    from qdp.perception.synthetic import CANONICAL_POINTS, _cached, _file_tag, load_obj, part_mesh, sample_surface
-
     mesh = part_mesh(furniture, part)
 
     def build():
@@ -101,8 +101,6 @@ def part_grid(furniture: str, part: str, voxel: float, margin: float) -> Surface
 def gripper_grids(robot: str, voxel: float, margin: float) -> tuple[SurfaceGrid, SurfaceGrid, SurfaceGrid, np.ndarray, np.ndarray]:
     """Surface grids of the hand and the two closed fingers in the tool frame, and the fingers'
     opening axes."""
-    from qdp.perception.synthetic import _cached, gripper_geometry
-
     import hashlib
 
     geo = gripper_geometry(robot)
@@ -131,8 +129,6 @@ class GeometricRefiner:
 
     def __init__(self, spec: FurnitureSpec, rotation: str = "rotinv", cfg: RefineConfig = RefineConfig(),
                  robot: str = "panda"):
-        from qdp.assembly.skills import Skill
-
         self.spec, self.rotation, self.cfg = spec, rotation, cfg
         self.skills = {int(Skill.parse(s)) for s in cfg.skills}
         self.grids = [part_grid(spec.name, p.name, cfg.voxel, cfg.margin) for p in spec.parts]

@@ -23,10 +23,15 @@ import torch
 
 from qdp.assembly.furniture import FurnitureSpec, get_furniture
 from qdp.assembly.skills import Query, Skill
+from qdp.assembly.transforms import quat_to_mat
+from qdp.models.diffusion import check_spacing
+from qdp.perception.synthetic import SyntheticCloud
 from qdp.policies.qdp.decoder import SkillDecoder
 from qdp.policies.qdp.encoder import QueryCentricEncoder
-from qdp.policies.qdp.states import condition_vector, ee_state, folded_heading, queried_targets, swing_axis
-from qdp.assembly.transforms import quat_to_mat
+from qdp.policies.qdp.refine import GeometricRefiner, RefineConfig
+from qdp.policies.qdp.states import (clip_gripper_width, condition_vector, ee_state, folded_heading, queried_targets,
+                                    swing_axis)
+from qdp.policies.registry import load_model
 
 
 @dataclass(frozen=True)
@@ -138,8 +143,6 @@ class QdpPolicy:
                 raise ValueError(f"encoder was trained for {n.n_parts} parts / {n.n_contacts} contacts, "
                                  f"{self.spec.name} has {self.spec.n_parts} / {self.spec.n_contacts}")
             if cloud_source is None:
-                from qdp.perception import SyntheticCloud
-
                 cloud_source = SyntheticCloud(self.spec, n_points=self.encoder.cfg.n_points, table=self.encoder.cfg.table,
                                               seed=seed)
         self.cloud_source = cloud_source
@@ -147,7 +150,6 @@ class QdpPolicy:
         if refine is not None:
             if self.encoder is None:
                 raise ValueError("refine needs the encoder's estimates: QDP-A (true states) has nothing to refine")
-            from qdp.policies.qdp.refine import GeometricRefiner, RefineConfig
 
             if not isinstance(refine, RefineConfig):
                 raise TypeError(f"refine must be a RefineConfig or None, got {type(refine).__name__}")
@@ -161,8 +163,6 @@ class QdpPolicy:
                                  f"got {inference_steps}")
         self.inference_steps = inference_steps
         if timestep_spacing is not None:
-            from qdp.models.diffusion import check_spacing
-
             check_spacing(timestep_spacing)
         self.timestep_spacing = timestep_spacing
         if action_steps is not None:
@@ -239,7 +239,7 @@ class QdpPolicy:
             est = {k: tg[k] for k in ("part_pos", "part_rot", "contact_pos")}
             est["contact_pos"] = np.where((qa[:, 2] >= 0)[:, None], est["contact_pos"], 0.0)
         else:
-            pts = torch.from_numpy(np.stack([np.asarray(self.cloud_source.cloud(_clip_width(o)).points, dtype=np.float32)
+            pts = torch.from_numpy(np.stack([np.asarray(self.cloud_source.cloud(clip_gripper_width(o)).points, dtype=np.float32)
                                              for o in obs_list])).to(self.device)
             out = self.encoder.estimate(pts, torch.as_tensor(ee, dtype=torch.float32, device=self.device),
                                         torch.as_tensor(qa, device=self.device))
@@ -434,18 +434,8 @@ class QdpPolicy:
         return bool(d[2] <= t.screw_height and width >= t.open_width and ee[2] - P[2] >= t.screw_clearance)
 
 
-def _clip_width(obs: dict) -> dict:
-    """The simulated fingers can close a fraction of a millimetre past zero: clip the opening."""
-    w = float(np.asarray(obs["robot"]["gripper_width"]).reshape(-1)[0])
-    if w >= 0:
-        return obs
-    return {**obs, "robot": {**obs["robot"], "gripper_width": np.array([0.0])}}
-
-
 def load_qdp(furniture: FurnitureSpec | str, decoder_dirs: dict, encoder_dir: str | Path | None = None, **kw) -> QdpPolicy:
     """Build a :class:`QdpPolicy` from exported model folders (``{skill: path}``, encoder path or None)."""
-    from qdp.policies.registry import load_model
-
     decs = {Skill.parse(k): load_model(p, SkillDecoder.kind) for k, p in decoder_dirs.items()}
     enc = load_model(encoder_dir, QueryCentricEncoder.kind) if encoder_dir is not None else None
     return QdpPolicy(furniture, decs, enc, **kw)

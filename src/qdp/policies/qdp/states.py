@@ -134,3 +134,11 @@ def queried_targets(spec: FurnitureSpec, query: np.ndarray, part_poses: np.ndarr
 def condition_vector(part_pos, part_rot, contact_pos, ee) -> np.ndarray:
     """Concatenate ``[s_i, s_j, s_e]`` along the last axis: ``(..., 3 + rot_dim + 3 + 10)``."""
     return np.concatenate([part_pos, part_rot, contact_pos, ee], axis=-1)
+
+
+def clip_gripper_width(obs: dict) -> dict:
+    """The simulated fingers can close a fraction of a millimetre past zero: clip the opening."""
+    w = float(np.asarray(obs["robot"]["gripper_width"]).reshape(-1)[0])
+    if w >= 0:
+        return obs
+    return {**obs, "robot": {**obs["robot"], "gripper_width": np.array([0.0])}}

@@ -11,10 +11,12 @@ from qdp.assembly.skills import Skill
 from qdp.data.sampler import split_episodes
 from qdp.data.sources import check_demonstrations
 from qdp.data.store import DemoStore
+from qdp.perception.synthetic import SyntheticCloud
 from qdp.policies.qdp.config import DecoderConfig, EncoderConfig
 from qdp.policies.qdp.datasets import DecoderDataset, EncoderDataset, store_furniture
 from qdp.policies.qdp.decoder import SkillDecoder
 from qdp.policies.qdp.encoder import QueryCentricEncoder
+from qdp.policies.registry import load_model
 from qdp.training.config import TrainConfig
 from qdp.training.loop import TrainResult, train
 
@@ -77,14 +79,10 @@ def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, t
     """
     from torch.utils.data import ConcatDataset
 
-    from qdp.perception import SyntheticCloud
-
     store = DemoStore(store_path)
     spec = store_furniture(store)
     init_model = None
     if init is not None:
-        from qdp.policies.registry import load_model
-
         init_model = load_model(init, QueryCentricEncoder.kind)
         cfg = init_model.cfg
         n = init_model.net
