@@ -94,7 +94,7 @@ def _crowded_layout() -> np.ndarray:
 
 
 def test_grasp_room_sees_the_fingers_sweep_and_orders_wait_for_a_crowded_leg():
-    from qdp.expert.fsm import CLEARANCE_WANTED, grasp_room
+    from qdp.expert.grasp_geometry import CLEARANCE_WANTED, grasp_room
     from qdp.expert.policy import order_executable
 
     spec, parts = square_table(), _crowded_layout()
@@ -140,7 +140,7 @@ def test_grasp_of_a_crowded_leg_leaves_its_neighbour_standing():
 def test_screw_runs_until_the_leg_is_seated_not_just_inside_the_tolerance():
     from qdp.assembly import predicates as P
     from qdp.assembly.transforms import rot_y
-    from qdp.expert.fsm import Screw
+    from qdp.expert.config import ScrewTuning
 
     spec = square_table()
     top = np.eye(4)
@@ -154,4 +154,4 @@ def test_screw_runs_until_the_leg_is_seated_not_just_inside_the_tolerance():
         state.part_poses[leg] = seated.copy()
         state.part_poses[leg][:3, :3] = seated[:3, :3] @ rot_y(np.deg2rad(turn_deg))
         assert P.is_assembled(spec, state, leg, hole)  # 15 degrees is inside FurnitureBench's 20
-        assert (P.seated_alignment(spec, state, leg, hole) >= Screw.SEATED_COS) == tight
+        assert (P.seated_alignment(spec, state, leg, hole) >= ScrewTuning().seated_cos) == tight

@@ -120,7 +120,7 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
     mixed with the current expert's). Returns a summary: episodes kept and attempted in this run,
     wall time, steps per second.
     """
-    from qdp.expert.fsm import EXPERT_VERSION
+    from qdp.expert.config import EXPERT_VERSION
     from qdp.sim.env import AssemblyEnv
 
     probe = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness, robot=cfg.robot)

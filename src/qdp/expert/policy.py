@@ -7,7 +7,13 @@ import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
-from qdp.expert.fsm import ExpertConfig, Grasp, Insert, Screw, SkillMachine, Stabilize
+from qdp.expert.config import ExpertConfig
+from qdp.expert.grasp import Grasp
+from qdp.expert.grasp_geometry import CLEARANCE_WANTED, grasp_room
+from qdp.expert.insert import Insert
+from qdp.expert.machine import SkillMachine
+from qdp.expert.screw import Screw
+from qdp.expert.stabilize import Stabilize
 
 MACHINES: dict[Skill, type[SkillMachine]] = {
     Skill.STABILIZE: Stabilize, Skill.GRASP: Grasp, Skill.INSERT: Insert, Skill.SCREW: Screw,
@@ -46,9 +52,7 @@ def order_executable(spec: FurnitureSpec, parts: np.ndarray, order: list[tuple[i
                      assembled: dict[int, int] | None = None) -> bool:
     """Whether every leg of ``order``, when its turn comes (the legs before it gone, the
     tabletop and assembled legs out of the way in the fixture corner), leaves the closing
-    fingers :data:`~qdp.expert.fsm.CLEARANCE_WANTED` of room from the legs still standing."""
-    from qdp.expert.fsm import CLEARANCE_WANTED, grasp_room
-
+    fingers :data:`~qdp.expert.grasp_geometry.CLEARANCE_WANTED` of room from the legs still standing."""
     gone = {spec.part_id(spec.base)} | set((assembled or {}).keys())
     for leg, _ in order:
         if grasp_room(spec, parts, leg, skip=gone) < CLEARANCE_WANTED:
