@@ -9,13 +9,13 @@ from qdp.agent import AgentConfig, HierarchicalAgent, build_low_level
 from qdp.agent.demo import DEFAULT_CHECKPOINTS
 from qdp.assembly.furniture import get_furniture
 from qdp.planner.loop import PlannerConfig, VlmPlanner
-from qdp.planner.vlm import OfflineReasoner
+from qdp.planner.rules import RuleBasedPlanner
 
 SHIPPED = Path(__file__).resolve().parents[1] / DEFAULT_CHECKPOINTS
 
 
 def _agent(spec, low, **cfg):
-    return HierarchicalAgent(VlmPlanner(spec, OfflineReasoner(), config=PlannerConfig()), low, AgentConfig(**cfg))
+    return HierarchicalAgent(VlmPlanner(spec, RuleBasedPlanner(), config=PlannerConfig()), low, AgentConfig(**cfg))
 
 
 def test_hierarchy_over_the_expert_assembles_one_leg(one_leg_env):
@@ -33,7 +33,7 @@ def test_hierarchy_over_the_expert_assembles_one_leg(one_leg_env):
 def test_one_leg_planner_names_only_the_target_leg(one_leg_env):
     spec = one_leg_env.furniture
     obs, _ = one_leg_env.reset(seed=1)
-    planner = VlmPlanner(spec, OfflineReasoner())
+    planner = VlmPlanner(spec, RuleBasedPlanner())
     ident = planner.reset(one_leg_env.render_camera("front"), obs)
     legs = [m for m in planner.marks if m.kind == "region" and m.label == spec.part_id("leg4") + 1]
     assert [t.mark for t in ident.secondary] == [legs[0].id]

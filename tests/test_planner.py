@@ -21,15 +21,11 @@ from qdp.planner.evaluation import (
 )
 from qdp.planner.loop import PlannerAnswerError, PlannerConfig, VlmPlanner
 from qdp.planner.marks import MarkTracker, draw_marks, linear_assignment
+from qdp.planner.openai_client import OpenAIClient
+from qdp.planner.replay import RecordReplayClient
+from qdp.planner.rules import RuleBasedPlanner
 from qdp.planner.segmenter import Sam2Segmenter, SimSegmenter
-from qdp.planner.vlm import (
-    OfflineReasoner,
-    OpenAIClient,
-    RecordReplayClient,
-    VlmError,
-    VlmMessage,
-    VlmRequest,
-)
+from qdp.planner.vlm import VlmError, VlmMessage, VlmRequest
 from qdp.sim.env import AssemblyEnv
 
 THREE_IN = {"assembled": {"leg1": "hole1", "leg2": "hole2", "leg3": "hole3"}, "tabletop_in_corner": True}
@@ -178,7 +174,7 @@ class _Scripted:
 def test_loop_retries_a_bad_answer_and_reports_when_it_never_gets_a_good_one(env):
     obs, _ = env.reset(seed=1, options=THREE_IN)
     fr = env.render_camera("front")
-    ident = OfflineReasoner()
+    ident = RuleBasedPlanner()
     pl = VlmPlanner(env.furniture, ident)
     pl.reset(fr, obs)
     leg4 = next(m.id for m in pl.marks if m.kind == "region" and m.label == 5)
@@ -298,7 +294,7 @@ def test_record_then_replay_gives_the_same_answers(tmp_path):
 # ---------------------------------------------------------------- the loop and the evaluation
 def test_vlm_pc_replans_after_a_perturbation_and_history_matters(env, tmp_path):
     world = EpisodeWorld(env, seed=2, options=THREE_IN)
-    pl = VlmPlanner(world.spec, OfflineReasoner(), config=PlannerConfig(history=3))
+    pl = VlmPlanner(world.spec, RuleBasedPlanner(), config=PlannerConfig(history=3))
     n0 = world.node(())
     ident = pl.reset(n0.frame, n0.obs)
     assert len(ident.secondary) == 4 and len(ident.contacts) == 4 and ident.gripper is not None
@@ -331,7 +327,7 @@ def test_vlm_pc_replans_after_a_perturbation_and_history_matters(env, tmp_path):
     assert (tmp_path / "plan" / "strip.png").stat().st_size > 10_000 and paths["png"].endswith("strip.png")
 
     # Without history the same images are misread: the inserted leg4 looks screwed.
-    nh = VlmPlanner(world.spec, OfflineReasoner(), config=PlannerConfig(history=0))
+    nh = VlmPlanner(world.spec, RuleBasedPlanner(), config=PlannerConfig(history=0))
     nh.reset(n0.frame, n0.obs)
     q = nh.next_query(n2.frame, n2.obs)
     assert classify(q, correct, False) == "incorrect_skill"   # it goes for leg1 instead of screwing leg4
@@ -390,14 +386,14 @@ def test_cli_registers_and_reports_bad_backends(tmp_path, monkeypatch):
 
 
 def test_offline_reasoner_prefers_a_standing_leg_and_another_after_a_failed_grasp():
-    from qdp.planner.vlm import OfflineReasoner
+    from qdp.planner.rules import RuleBasedPlanner
 
     def region(i, ext):
         return {"id": i, "lo": [0.0, 0.0, 0.0], "hi": list(ext), "visible": True}
 
     up, flat = (0.03, 0.03, 0.086), (0.086, 0.03, 0.03)
     req = VlmRequest("replan", [], {"current": {"regions": [region(1, flat), region(2, up), region(3, up)]}})
-    pick = OfflineReasoner._pick_leg
+    pick = RuleBasedPlanner._pick_leg
     assert pick(req, [1, 2, 3], [])[0] == 2                       # leg 1 lies on its side
     lid, why = pick(req, [1, 2, 3], [({}, {"skill": "grasp", "part": 2})])
     assert lid == 3 and "failed" in why                            # leg 2's grasp just failed

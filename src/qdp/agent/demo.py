@@ -158,12 +158,12 @@ def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("on
     from qdp.agent.hierarchy import build_low_level
     from qdp.assembly.furniture import get_furniture
     from qdp.planner.loop import PlannerConfig, VlmPlanner
-    from qdp.planner.vlm import OfflineReasoner
+    from qdp.planner.rules import RuleBasedPlanner
     from qdp.sim.env import AssemblyEnv
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    make_client = make_client or OfflineReasoner
+    make_client = make_client or RuleBasedPlanner
     t0 = time.perf_counter()
     summary = {"low_level": low_level, "checkpoints": checkpoints if low_level != "expert" else None,
                "pose_refine": pose_refine if low_level == "qdp" else None,

@@ -72,11 +72,12 @@ class HierarchyEvalConfig:
 
 
 def _client(cfg: HierarchyEvalConfig):
-    from qdp.planner.vlm import OfflineReasoner, OpenAIClient
+    from qdp.planner.openai_client import OpenAIClient
+    from qdp.planner.rules import RuleBasedPlanner
 
     if cfg.backend == "openai":
         return OpenAIClient(model=cfg.model, base_url=cfg.base_url)
-    return OfflineReasoner()
+    return RuleBasedPlanner()
 
 
 _AGENT = None

@@ -11,7 +11,9 @@ import json
 def client_factory(args: argparse.Namespace):
     """A function returning a fresh VLM client for the chosen backend (and recording); shared with
     ``qdp demo``."""
-    from qdp.planner.vlm import OfflineReasoner, OpenAIClient, RecordReplayClient
+    from qdp.planner.openai_client import OpenAIClient
+    from qdp.planner.replay import RecordReplayClient
+    from qdp.planner.rules import RuleBasedPlanner
 
     if args.backend == "replay":
         if not args.recording:
@@ -27,7 +29,7 @@ def client_factory(args: argparse.Namespace):
         make()  # fail early on a missing key
     else:
         def make():
-            return OfflineReasoner()
+            return RuleBasedPlanner()
     if getattr(args, "record", None):
         inner = make
 
