@@ -20,13 +20,7 @@ from qdp.perception import (
     random_sample,
     voxel_downsample,
 )
-from qdp.perception.augment import (
-    global_jitter,
-    point_dropout,
-    point_noise,
-    remove_hidden,
-    visible_mask,
-)
+from qdp.perception.augment import CloudAugment, visible_mask
 from qdp.perception.rendered import frames_from_env, simulation_pipeline
 from qdp.perception.sampling import covering_radius, nearest_distances
 from qdp.perception.types import CloudSource
@@ -193,23 +187,25 @@ def test_voxel_downsample_keeps_one_point_per_voxel_with_labels():
 
 # ------------------------------------------------------------------ augmentation
 def test_augmentations_keep_counts_and_do_what_they_say():
-    g = torch.Generator().manual_seed(0)
-    pts = torch.rand(2, 1000, 3, generator=g)
-    n = point_noise(pts, sigma=0.002, clip=0.005, generator=g)
-    assert (n - pts).abs().max() <= 0.005 + 1e-7 and 0.0015 < float((n - pts).std()) < 0.0025
-    d, idx = point_dropout(pts, 0.3, generator=g)
-    assert d.shape == pts.shape and 0.6 < len(set(idx[0].tolist())) / 1000 < 0.8
-    j = global_jitter(pts, 0.01, 5.0, generator=g)
-    for b in range(2):  # rigid: pairwise distances kept
-        assert torch.allclose(torch.cdist(j[b].double(), j[b].double()), torch.cdist(pts[b].double(), pts[b].double()), atol=1e-5)
+    rng = np.random.default_rng(0)
+    pts = rng.random((1000, 3)).astype(np.float32)
+    n = CloudAugment(noise=0.002, dropout=0.0)(pts, np.random.default_rng(1))
+    assert n.shape == pts.shape and n.dtype == np.float32 and 0.0015 < float((n - pts).std()) < 0.0025
+    d = CloudAugment(noise=0.0, dropout=0.3)(pts, np.random.default_rng(2))
+    assert d.shape == pts.shape and 0.6 < len(np.unique(d, axis=0)) / 1000 < 0.8
+    assert np.isin(d.view([("", d.dtype)] * 3), pts.view([("", pts.dtype)] * 3)).all()  # copies of kept points
     # a sphere seen from one side: only the near half survives hidden-point removal
+    g = torch.Generator().manual_seed(0)
     s = torch.randn(4000, 3, generator=g)
     s = 0.05 * s / s.norm(dim=1, keepdim=True)
     vis = visible_mask(s, [[0.5, 0.0, 0.0]], angular_resolution_deg=1.0, depth_tolerance=0.01)
     assert bool((s[vis][:, 0] > -0.005).all()) and float(vis[s[:, 0] > 0.03].float().mean()) > 0.97
     assert 0.25 < float(vis.float().mean()) < 0.55
-    h, hidx = remove_hidden(s, [[0.5, 0.0, 0.0]], 1.0, 0.01)
-    assert h.shape == s.shape and bool(vis[hidx].all())
+    sn = s.numpy()
+    h = CloudAugment(noise=0.0, dropout=0.0, viewpoints=((0.5, 0.0, 0.0),), angular_resolution_deg=1.0)(sn, rng)
+    assert h.shape == sn.shape and bool((h[:, 0] > -0.005).all()) and not np.shares_memory(h, sn)
+    with pytest.raises(ValueError, match="dropout"):
+        CloudAugment(dropout=1.0)
 
 
 # ------------------------------------------------------------------ fusion / real rig

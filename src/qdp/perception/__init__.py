@@ -8,8 +8,8 @@ Every source produces a :class:`PointCloud` (``points (N, 3)`` float32 world met
 * :class:`RenderedCloud` — the simulator's depth cameras through the real-rig pipeline;
 * :func:`preprocess` — K calibrated RGB-D frames (files or RealSense) to an N-point cloud.
 
-Down-sampling (:mod:`~qdp.perception.sampling`) and augmentation
-(:mod:`~qdp.perception.augment`) are batched torch functions, CPU or GPU.
+Down-sampling (:mod:`~qdp.perception.sampling`) is batched torch, CPU or GPU; the training-time
+augmentation, with hidden-point removal, is :class:`~qdp.perception.augment.CloudAugment`.
 """
 
 from qdp.perception.fusion import RGBDFrame, fuse

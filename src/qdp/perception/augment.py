@@ -1,81 +1,66 @@
-"""Point-cloud augmentations in torch, batched ``(B, N, 3)`` (a single ``(N, 3)`` works too).
+"""The training-time augmentation of point clouds (the encoder's and the baselines'), and visibility.
 
-All keep the point count ``N`` fixed, so batches stay rectangular: where points are removed
-(dropout, hidden-point removal) each removed point is replaced by a copy of a randomly chosen
-kept point of the same cloud (pad by repetition). Functions that remove points also return the
-``(B, N)`` source indices, so labels can follow with :func:`qdp.perception.sampling.gather_points`.
-Randomness comes only from the ``torch.Generator`` passed in (CPU), for reproducibility.
+:class:`CloudAugment` is what the training datasets apply to every composed cloud, drawing from
+the dataset's per-sample ``numpy`` generator: per-point Gaussian noise, random point dropout
+and, optionally, hidden-point removal from virtual cameras (the surfaces a real rig cannot see;
+the deployable path's clouds lack them). Every step keeps the point count ``N`` fixed: a removed
+point is replaced by a copy of a randomly chosen kept one.
+
+:func:`visible_mask` is the z-buffer test behind the hidden-point removal, in torch and batched
+``(B, N, 3)``; benchmarks use it to compare synthetic and rendered clouds.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from qdp.perception.sampling import _as_batched, gather_points
+from qdp.perception.sampling import _as_batched
 
 
-def _rand(shape, generator, device, normal=False):
-    t = torch.randn(shape, generator=generator) if normal else torch.rand(shape, generator=generator)
-    return t.to(device)
+@dataclass(frozen=True)
+class CloudAugment:
+    """``aug(points (N, 3) float32, rng) -> points (N, 3)``: the augmentation of one training cloud.
 
-
-def point_noise(points, sigma: float = 0.002, clip: float | None = 0.005, generator=None) -> torch.Tensor:
-    """Add i.i.d. Gaussian noise of std ``sigma`` (m) per coordinate, clipped to ``+-clip``."""
-    p, single = _as_batched(points)
-    n = _rand(p.shape, generator, p.device, normal=True) * sigma
-    if clip is not None:
-        n = n.clamp(-clip, clip)
-    out = p + n
-    return out[0] if single else out
-
-
-def refill(keep: torch.Tensor, generator=None) -> torch.Tensor:
-    """``(B, N)`` source indices that keep the points where ``keep (B, N)`` is true and replace
-    the others by uniformly chosen kept points of the same cloud. A cloud with no kept point
-    keeps all its points (and is reported nowhere: check ``keep.any(1)`` if that matters)."""
-    B, N = keep.shape
-    keep = keep.clone()
-    keep[~keep.any(1)] = True
-    ar = torch.arange(N, device=keep.device).expand(B, N)
-    # kept indices first (stable order), then pick replacements among the first n_kept
-    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)
-    n_kept = keep.sum(1, keepdim=True)
-    pick = (_rand((B, N), generator, keep.device) * n_kept).long().clamp_max(N - 1)
-    repl = torch.gather(order, 1, pick)
-    return torch.where(keep, ar, repl)
-
-
-def point_dropout(points, rate: float = 0.1, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Drop each point with probability ``rate`` (replaced by repeats of kept points).
-
-    Returns ``points (B, N, 3)`` and the source indices ``(B, N)``.
+    In order: hidden-point removal from ``viewpoints`` (``(V, 3)`` world camera positions, m;
+    off when ``None``), Gaussian noise of std ``noise`` (m) per coordinate, and dropout of each
+    point with probability ``dropout``. Removed points are replaced by copies of kept ones drawn
+    from ``rng``. With ``viewpoints=None`` the random stream is the noise draw, then the dropout
+    draws, as training has always used it.
     """
-    if not 0.0 <= rate < 1.0:
-        raise ValueError(f"dropout rate must be in [0, 1), got {rate}")
-    p, single = _as_batched(points)
-    keep = _rand(p.shape[:2], generator, p.device) >= rate
-    idx = refill(keep, generator)
-    out = gather_points(p, idx)
-    return (out[0], idx[0]) if single else (out, idx)
+
+    noise: float = 0.001
+    dropout: float = 0.1
+    viewpoints: tuple[tuple[float, float, float], ...] | None = None
+    angular_resolution_deg: float = 0.5
+    depth_tolerance: float = 0.01
+
+    def __post_init__(self):
+        if self.noise < 0 or not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"noise must be >= 0 and dropout in [0, 1), got {self.noise}, {self.dropout}")
+
+    def __call__(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        out = points
+        if self.viewpoints is not None:
+            seen = visible_mask(torch.from_numpy(np.ascontiguousarray(out, dtype=np.float32)), self.viewpoints,
+                                self.angular_resolution_deg, self.depth_tolerance).numpy()
+            out = _refill(out.copy(), ~seen, rng)
+        out = out + rng.normal(0.0, self.noise, out.shape).astype(np.float32)
+        if self.dropout > 0:
+            out = _refill(out, rng.random(len(out)) < self.dropout, rng)
+        return out
 
 
-def global_jitter(points, translation: float = 0.005, rotation_deg: float = 2.0,
-                  about=None, generator=None) -> torch.Tensor:
-    """A small rigid motion per cloud: a uniform translation in ``+-translation`` (m) per axis
-    and a rotation about the vertical (world z) by a uniform angle in ``+-rotation_deg``,
-    about ``about (3,)`` (default each cloud's centroid)."""
-    p, single = _as_batched(points)
-    B = p.shape[0]
-    a = (_rand((B,), generator, p.device) * 2 - 1) * math.radians(rotation_deg)
-    t = (_rand((B, 3), generator, p.device) * 2 - 1) * translation
-    c, s = torch.cos(a), torch.sin(a)
-    R = torch.zeros(B, 3, 3, dtype=p.dtype, device=p.device)
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-    o = p.mean(1, keepdim=True) if about is None else torch.as_tensor(about, dtype=p.dtype, device=p.device).view(1, 1, 3)
-    out = torch.einsum("bij,bnj->bni", R, p - o) + o + t[:, None].to(p.dtype)
-    return out[0] if single else out
+def _refill(points: np.ndarray, drop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``points`` with the ``drop`` ones replaced by copies of uniformly chosen kept ones (in place
+    when it can; unchanged when none or all are dropped)."""
+    if drop.any() and not drop.all():
+        keep = np.flatnonzero(~drop)
+        points[drop] = points[rng.choice(keep, size=int(drop.sum()))]
+    return points
 
 
 def visible_mask(points, viewpoints, angular_resolution_deg: float = 0.5, depth_tolerance: float = 0.01) -> torch.Tensor:
@@ -112,14 +97,3 @@ def visible_mask(points, viewpoints, angular_resolution_deg: float = 0.5, depth_
         zmin.scatter_reduce_(0, key.reshape(-1), r.reshape(-1), reduce="amin")
         vis |= r <= zmin[key] + depth_tolerance
     return vis[0] if single else vis
-
-
-def remove_hidden(points, viewpoints, angular_resolution_deg: float = 0.5, depth_tolerance: float = 0.01,
-                  generator=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Hidden-point removal from virtual cameras (:func:`visible_mask`); removed points are
-    replaced by repeats of visible ones. Returns ``points (B, N, 3)`` and source indices ``(B, N)``."""
-    p, single = _as_batched(points)
-    keep = visible_mask(p, viewpoints, angular_resolution_deg, depth_tolerance)
-    idx = refill(keep, generator)
-    out = gather_points(p, idx)
-    return (out[0], idx[0]) if single else (out, idx)

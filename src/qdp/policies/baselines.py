@@ -6,12 +6,13 @@ from pathlib import Path
 
 from qdp.data.sources import check_demonstrations
 from qdp.data.store import DemoStore
+from qdp.perception.augment import CloudAugment
 from qdp.perception.synthetic import SyntheticCloud
 from qdp.policies.bc.modeling import BC_PRESETS, BcModel
 from qdp.policies.cloud_data import CloudChunkDataset
 from qdp.policies.dp3.modeling import DP3_PRESETS, Dp3Model
 from qdp.policies.qdp.datasets import store_furniture
-from qdp.policies.qdp.train import _split, cloud_augment
+from qdp.policies.qdp.train import _split
 from qdp.training.loop import TrainResult, train
 
 
@@ -31,7 +32,7 @@ def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg
     comp = SyntheticCloud(spec, n_points=cfg.n_points, table=cfg.table, seed=tcfg.seed)
     tr, va = _split(store, tcfg)
     kw = dict(horizon=cfg.horizon, n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps)
-    train_ds = CloudChunkDataset(store, comp, episodes=tr, augment=cloud_augment(), seed=tcfg.seed, **kw)
+    train_ds = CloudChunkDataset(store, comp, episodes=tr, augment=CloudAugment(), seed=tcfg.seed, **kw)
     val_ds = CloudChunkDataset(store, comp, episodes=va, seed=tcfg.seed + 1, **kw) if va.any() else None
     cls = {"bc": BcModel, "dp3": Dp3Model}[kind]
     model = cls(cfg, train_ds.fit_normalizers(seed=tcfg.seed))

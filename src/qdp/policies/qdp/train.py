@@ -11,6 +11,7 @@ from qdp.assembly.skills import Skill
 from qdp.data.sampler import split_episodes
 from qdp.data.sources import check_demonstrations
 from qdp.data.store import DemoStore
+from qdp.perception.augment import CloudAugment
 from qdp.perception.synthetic import SyntheticCloud
 from qdp.policies.qdp.config import DecoderConfig, EncoderConfig
 from qdp.policies.qdp.datasets import DecoderDataset, EncoderDataset, store_furniture
@@ -19,22 +20,6 @@ from qdp.policies.qdp.encoder import QueryCentricEncoder
 from qdp.policies.registry import load_model
 from qdp.training.config import TrainConfig
 from qdp.training.loop import TrainResult, train
-
-
-def cloud_augment(noise: float = 0.001, dropout: float = 0.1):
-    """Per-point Gaussian noise (m) and random point dropout (dropped points replaced by copies
-    of kept ones, so the count stays fixed) — the training-time augmentation of the encoder."""
-
-    def aug(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        out = points + rng.normal(0.0, noise, points.shape).astype(np.float32)
-        if dropout > 0:
-            drop = rng.random(len(out)) < dropout
-            if drop.any() and not drop.all():
-                keep = np.flatnonzero(~drop)
-                out[drop] = out[rng.choice(keep, size=int(drop.sum()))]
-        return out
-
-    return aug
 
 
 def _split(store: DemoStore, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +76,7 @@ def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, t
                              f"holds {spec.n_parts} / {spec.n_contacts}")
     comp = SyntheticCloud(spec, n_points=cfg.n_points, table=cfg.table, seed=tcfg.seed)
     tr, va = _split(store, tcfg)
-    aug = cloud_augment()
+    aug = CloudAugment()
     train_ds = EncoderDataset(store, comp, cfg.rotation, tr, cfg.screw_cap, augment=aug, seed=tcfg.seed)
     val_ds = EncoderDataset(store, comp, cfg.rotation, va, cfg.screw_cap, seed=tcfg.seed + 1) if va.any() else None
     normalizers = init_model.normalizers if init_model is not None else \
