@@ -73,16 +73,6 @@ KNOWN_VIOLATIONS: dict[tuple[str, str], str] = {
 
 # qdp modules whose in-function qdp imports are still to be lifted (none hides a cycle), owned by others.
 KNOWN_LAZY: dict[str, str] = {
-    "qdp.agent": "TODO(runner engineer): demo, evaluate, hierarchy",
-    "qdp.evaluation.harness": "TODO(runner engineer)",
-    "qdp.evaluation.lockstep": "TODO(runner engineer)",
-    "qdp.evaluation.rollout": "TODO(runner engineer)",
-    "qdp.planner.evaluation": "TODO(runner engineer)",
-    "qdp.data.collect": "TODO(store engineer)",
-    "qdp.data.store": "TODO(store engineer): the version constants of the root package",
-    "qdp.sim.core": "TODO(physics engineer)",
-    "qdp.sim.scene": "TODO(physics engineer)",
-    "qdp.evaluation.plots": "TODO(libraries engineer)",
     "qdp.perception.synthetic": "TODO(libraries engineer): its sim imports go with the sim dependency itself",
 }
 

@@ -21,9 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent, QueryRecord, query_name
+from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent, QueryRecord, build_low_level, legs_assembled, query_name
+from qdp.assembly.furniture import get_furniture
 from qdp.common.files import write_json_atomic
 from qdp.common.video import VideoWriter
+from qdp.planner.loop import PlannerConfig, VlmPlanner
+from qdp.planner.marks import draw_marks
+from qdp.planner.rules import RuleBasedPlanner
+from qdp.sim.env import AssemblyEnv
 
 PANEL_W = 256
 DEFAULT_CHECKPOINTS = "checkpoints/qdp_cpu_square_table"
@@ -73,7 +78,6 @@ class VideoObserver:
     def on_step(self, env, obs: dict, query, k: int) -> None:
         if k % self.every:
             return
-        from qdp.planner.marks import draw_marks
 
         fr = env.unwrapped.render_camera(self.planner.config.camera)
         marks = self.planner.track(fr, obs)
@@ -81,15 +85,11 @@ class VideoObserver:
         self.writer.add(self._compose(img, f"step {k:3d}  {self.query_text}"))
 
     def on_skill_end(self, record: QueryRecord, env, obs: dict) -> None:
-        from qdp.agent.hierarchy import legs_assembled
-
         self.records.append(record)
         self.legs = legs_assembled(self.spec, obs)
 
     def finish(self, env, obs: dict, text: str) -> None:
         """Close on the final scene (marks tracked to it) with the outcome in the banner."""
-        from qdp.planner.marks import draw_marks
-
         cam = self.planner.config.camera if self.planner is not None else "front"
         fr = env.unwrapped.render_camera(cam)
         img = fr.rgb if self.planner is None else draw_marks(fr.rgb, self.planner.track(fr, obs),
@@ -155,12 +155,6 @@ def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("on
         progress: ``progress(str)`` for a line per finished episode.
     Returns the summary (also in ``<out>/summary.json``).
     """
-    from qdp.agent.hierarchy import build_low_level
-    from qdp.assembly.furniture import get_furniture
-    from qdp.planner.loop import PlannerConfig, VlmPlanner
-    from qdp.planner.rules import RuleBasedPlanner
-    from qdp.sim.env import AssemblyEnv
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     make_client = make_client or RuleBasedPlanner

@@ -20,8 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from qdp.agent.hierarchy import OUTCOMES
+from qdp.agent.hierarchy import OUTCOMES, AgentConfig, HierarchicalAgent, build_low_level
+from qdp.assembly.furniture import get_furniture
+from qdp.common.files import write_json_atomic
 from qdp.evaluation.harness import read_episodes
+from qdp.planner.loop import PlannerConfig, VlmPlanner
+from qdp.planner.openai_client import OpenAIClient
+from qdp.planner.rules import RuleBasedPlanner
+from qdp.policies.qdp.refine import refine_config
+from qdp.sim.env import AssemblyEnv
 
 
 @dataclass
@@ -63,7 +70,6 @@ class HierarchyEvalConfig:
             raise ValueError(f"unknown backend {self.backend!r}; choose offline or openai")
         if self.episodes < 1 or self.workers < 1:
             raise ValueError("episodes and workers must be at least 1")
-        from qdp.policies.qdp.refine import refine_config
 
         refine_config(self.pose_refine)
 
@@ -72,9 +78,6 @@ class HierarchyEvalConfig:
 
 
 def _client(cfg: HierarchyEvalConfig):
-    from qdp.planner.openai_client import OpenAIClient
-    from qdp.planner.rules import RuleBasedPlanner
-
     if cfg.backend == "openai":
         return OpenAIClient(model=cfg.model, base_url=cfg.base_url)
     return RuleBasedPlanner()
@@ -88,9 +91,6 @@ def _init_worker(cfg_d: dict) -> None:
 
     torch.set_num_threads(1)
     global _AGENT
-    from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent, build_low_level
-    from qdp.planner.loop import PlannerConfig, VlmPlanner
-    from qdp.sim.env import AssemblyEnv
 
     cfg = HierarchyEvalConfig(**cfg_d)
     env = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness, max_episode_steps=10**7)
@@ -137,8 +137,6 @@ def summarize(cfg: HierarchyEvalConfig, episodes: list[dict]) -> dict:
 
 def evaluate_hierarchy(cfg: HierarchyEvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation and write its results JSON to ``out``."""
-    from qdp.common.files import write_json_atomic
-
     out = Path(out)
     folder = out.with_name(out.stem + ".episodes")
     cfg_file = folder / "config.json"
@@ -149,8 +147,6 @@ def evaluate_hierarchy(cfg: HierarchyEvalConfig, out: str | Path, progress: bool
             raise ValueError(f"{folder} holds episodes of another configuration; use another --out or delete "
                              f"that folder")
     if cfg.low_level != "expert":  # fail here, not in every worker
-        from qdp.agent.hierarchy import build_low_level
-        from qdp.assembly.furniture import get_furniture
 
         build_low_level(cfg.low_level, get_furniture(cfg.furniture), cfg.checkpoints)
     folder.mkdir(parents=True, exist_ok=True)

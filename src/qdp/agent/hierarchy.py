@@ -23,11 +23,23 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+import qdp
+from qdp.assembly.predicates import assembled_pairs, scene_state_from_obs, skill_succeeded, task_success
 from qdp.assembly.skills import Query, Skill
+from qdp.evaluation.rollout import DEFAULT_SKILL_TIMEOUTS
+from qdp.expert.policy import ExpertPolicy
+from qdp.perception import SyntheticCloud
+from qdp.planner.evaluation import clear_view
+from qdp.planner.loop import PlannerAnswerError
+from qdp.policies.chunk_policy import ChunkPolicy
+from qdp.policies.qdp.refine import refine_config
+from qdp.policies.qdp.runtime import QdpPolicy
+from qdp.policies.registry import load_model
 
 OUTCOMES = ("success", "planner_done", "invalid_answer", "no_progress", "query_limit", "step_limit", "sim_unstable")
 """How an episode ends: ``success`` (the planner said done and the furniture is assembled),
@@ -140,8 +152,6 @@ def query_name(spec, q: Query | None) -> str:
 
 def legs_assembled(spec, obs: dict) -> int:
     """Number of the furniture's target legs assembled (screwed tight), in distinct holes."""
-    from qdp.assembly.predicates import assembled_pairs, scene_state_from_obs
-
     pairs = assembled_pairs(spec, scene_state_from_obs(obs))
     holes = {pairs[spec.part_id(n)] for n in spec.targets if spec.part_id(n) in pairs}
     return len(holes)
@@ -163,11 +173,6 @@ class HierarchicalAgent:
     def run_episode(self, env, seed: int, options: dict | None = None,
                     observer: EpisodeObserver | None = None) -> HierarchyEpisode:
         """Reset ``env`` with ``seed`` and run the hierarchy until the episode ends."""
-        from qdp.evaluation.rollout import DEFAULT_SKILL_TIMEOUTS
-        from qdp.assembly.predicates import skill_succeeded
-        from qdp.planner.evaluation import clear_view
-        from qdp.planner.loop import PlannerAnswerError
-
         t0 = time.perf_counter()
         cfg = self.config
         u = env.unwrapped
@@ -238,8 +243,6 @@ class HierarchicalAgent:
         return self._finish(ep, spec, obs, t0)
 
     def _finish(self, ep: HierarchyEpisode, spec, obs: dict, t0: float) -> HierarchyEpisode:
-        from qdp.assembly.predicates import scene_state_from_obs, task_success
-
         self.last_obs = obs  # the final observation, for a closing picture
         ep.legs_assembled = legs_assembled(spec, obs)
         ep.success = ep.outcome != "sim_unstable" and task_success(spec, scene_state_from_obs(obs))
@@ -268,8 +271,6 @@ def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int =
     from pathlib import Path
 
     if kind == "expert":
-        from qdp.expert.policy import ExpertPolicy
-
         return ExpertPolicy(spec, seed=seed)
     if kind not in ("qdp", "qdp-a", "bc", "dp3"):
         raise ValueError(f"unknown low level {kind!r}; choose qdp, qdp-a, bc, dp3 or expert")
@@ -279,20 +280,14 @@ def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int =
     if not root.is_dir():
         raise FileNotFoundError(f"checkpoint folder {root} does not exist; train with `qdp train` or use the "
                                 f"shipped checkpoints/ folder")
-    from qdp.perception import SyntheticCloud
-    from qdp.policies.registry import load_model
 
     if kind in ("bc", "dp3"):
-        from qdp.policies.chunk_policy import ChunkPolicy
-
         model = load_model(_need(root / kind), kind, device=device)
         cs = SyntheticCloud(spec, n_points=model.cfg.n_points, table=model.cfg.table, seed=seed)
         return ChunkPolicy(spec, model, cs, seed=seed)
-    from qdp.policies.qdp.runtime import QdpPolicy
 
     decs = {s: load_model(_need(root / f"decoder_{s.name.lower()}"), "qdp-decoder", device=device) for s in Skill}
     enc = None if kind == "qdp-a" else load_model(_need(root / "encoder"), "qdp-encoder", device=device)
-    from qdp.policies.qdp.refine import refine_config
 
     refine = refine_config(pose_refine) if kind == "qdp" else None
     return QdpPolicy(spec, decs, enc, seed=seed, device=device, refine=refine)
@@ -301,10 +296,6 @@ def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int =
 def resolve_checkpoints(path) -> "Path":
     """``path`` as given, or, when it is relative and absent, under the source checkout (so
     ``checkpoints/...`` works from any working directory of an editable install)."""
-    from pathlib import Path
-
-    import qdp
-
     p = Path(path)
     if p.exists() or p.is_absolute():
         return p

@@ -17,7 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from qdp.assembly.transforms import mat_from_rot6d, mat_to_quat, quat_to_mat
 from qdp.data.store import DemoStore, DemoWriter
+from qdp.evaluation.rollout import run_task
+from qdp.expert.config import EXPERT_VERSION
+from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
+from qdp.sim.env import AssemblyEnv
 
 
 @dataclass(frozen=True)
@@ -45,8 +50,6 @@ _ENV_CACHE: dict = {}
 
 
 def _env(furniture: str, randomness: str, robot: str):
-    from qdp.sim.env import AssemblyEnv
-
     key = (furniture, randomness, robot)
     if _ENV_CACHE.get("key") != key:
         _ENV_CACHE.clear()
@@ -64,8 +67,6 @@ def empty_rows() -> dict[str, list]:
 
 def append_row(rows: dict[str, list], env, o: dict, action: np.ndarray, query, first: bool) -> None:
     """Append one step's store row (the observation ``o`` before ``action`` is applied)."""
-    from qdp.assembly.transforms import mat_from_rot6d, mat_to_quat, quat_to_mat
-
     r = o["robot"]
     for k in ("ee_pos", "ee_quat", "ee_vel", "gripper_width", "joint_pos", "joint_vel"):
         rows[k].append(r[k])
@@ -85,9 +86,6 @@ def append_row(rows: dict[str, list], env, o: dict, action: np.ndarray, query, f
 
 def record_episode(cfg: CollectConfig, seed: int) -> tuple[dict[str, np.ndarray], dict]:
     """Run the expert on one seeded episode and return (per-step arrays, episode info)."""
-    from qdp.evaluation.rollout import run_task
-    from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
-
     env = _env(cfg.furniture, cfg.randomness, cfg.robot)
     spec = env.furniture
     obs, _ = env.reset(seed=seed)
@@ -120,9 +118,6 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
     mixed with the current expert's). Returns a summary: episodes kept and attempted in this run,
     wall time, steps per second.
     """
-    from qdp.expert.config import EXPERT_VERSION
-    from qdp.sim.env import AssemblyEnv
-
     probe = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness, robot=cfg.robot)
     spec = probe.furniture
     header = {

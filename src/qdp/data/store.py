@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from qdp import SIM_VERSION, __version__
+
 SCHEMA = "qdp.demonstrations"
 SCHEMA_VERSION = 1
 CHUNK_STEPS = 2048
@@ -95,7 +97,6 @@ def _check_header(attrs: dict, path: Path, expect: dict | None) -> None:
             f"{path} was written with store schema version {attrs.get('schema_version')}, this qdp reads "
             f"version {SCHEMA_VERSION}; re-collect it with this version or use the qdp release that wrote it"
         )
-    from qdp import SIM_VERSION
 
     if attrs.get("sim_version") != SIM_VERSION:
         raise StoreError(
@@ -208,7 +209,6 @@ class DemoWriter:
     def __init__(self, path: str | Path, header: dict[str, Any], n_parts: int, n_contacts: int,
                  state_size: int, max_legs: int = 4):
         zarr = _import_zarr()
-        from qdp import SIM_VERSION, __version__
 
         self.path = Path(path)
         self.steps = step_keys(n_parts, n_contacts, state_size)

@@ -25,7 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-from qdp.assembly.skills import Skill
+from qdp.assembly.skills import NO_CONTACT, Query, Skill
+from qdp.common.files import write_json_atomic
+from qdp.common.video import VideoWriter, caption
+from qdp.evaluation.lockstep import default_setup, run_lockstep
+from qdp.expert.policy import ExpertPolicy
+from qdp.perception import SyntheticCloud
+from qdp.policies.chunk_policy import ChunkPolicy
+from qdp.policies.qdp.refine import refine_config
+from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig
+from qdp.policies.registry import load_model
+from qdp.sim.env import AssemblyEnv
 
 SCHEMA, SCHEMA_VERSION = "qdp-eval", 1
 POLICIES = ("expert", "qdp", "qdp-a", "bc", "dp3")
@@ -77,7 +87,6 @@ class EvalConfig:
             raise ValueError(f"policy {self.policy} needs --policy-dir (a folder written by qdp train)")
         if self.rollouts < 1 or self.repetitions < 1:
             raise ValueError("rollouts and repetitions must be at least 1")
-        from qdp.policies.qdp.refine import refine_config
 
         refine_config(self.pose_refine)
         if self.pose_refine and self.policy != "qdp":
@@ -105,15 +114,9 @@ def _model_dir(cfg: EvalConfig, run: str, step: int | None = None) -> Path:
 
 
 def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
-    from qdp.expert.policy import ExpertPolicy
-
     if cfg.policy == "expert":
         return lambda n: ExpertPolicy(spec, seed=cfg.seed)
     if cfg.policy in ("bc", "dp3"):
-        from qdp.perception import SyntheticCloud
-        from qdp.policies.chunk_policy import ChunkPolicy
-        from qdp.policies.registry import load_model
-
         model = load_model(_model_dir(cfg, cfg.policy), cfg.policy)
 
         def make(n):
@@ -122,15 +125,10 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
             return ChunkPolicy(spec, model, cs, seed=cfg.seed, n_envs=n)
 
         return make
-    from qdp.perception import SyntheticCloud
-    from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig
-    from qdp.policies.registry import load_model
 
     decs = {Skill.parse(s): load_model(_model_dir(cfg, f"decoder_{s}"), "qdp-decoder") for s in SKILLS}
     enc_step = cfg.encoder_step if cfg.encoder_step is not None else cfg.checkpoint_step
     enc = None if cfg.policy == "qdp-a" else load_model(_model_dir(cfg, "encoder", enc_step), "qdp-encoder")
-
-    from qdp.policies.qdp.refine import refine_config
 
     refine = refine_config(cfg.pose_refine)
 
@@ -152,8 +150,6 @@ def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
 def _scene(cfg: EvalConfig):
     """``(furniture name, spec, shape variants or None)`` of an evaluation: the order breakdown runs
     on square_table, the shape breakdown with every target leg twisted."""
-    from qdp.sim.env import AssemblyEnv
-
     furniture = "square_table" if cfg.breakdown == "order" else cfg.furniture
     env0 = AssemblyEnv(furniture=furniture)
     spec = env0.furniture
@@ -163,14 +159,10 @@ def _scene(cfg: EvalConfig):
 
 
 def _episode_setup(cfg: EvalConfig):
-    from qdp.evaluation.lockstep import default_setup
-
     if cfg.breakdown != "order":
         return default_setup
 
     def setup(env, seed):
-        from qdp.assembly.skills import NO_CONTACT, Query
-
         spec = env.unwrapped.furniture
         rng = np.random.default_rng(seed)
         legs = [spec.part_id(p.name) for p in spec.parts if p.name != spec.base]
@@ -217,8 +209,6 @@ def _worker(args) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from qdp.evaluation.lockstep import run_lockstep
-    from qdp.sim.env import AssemblyEnv
 
     cfg = EvalConfig(**cfg_d)
     furniture, spec, variants = _scene(cfg)
@@ -303,11 +293,6 @@ def summarize(cfg: EvalConfig, episodes: list[dict]) -> dict:
 def record_videos(cfg: EvalConfig, n: int, out_dir: str | Path, camera: str = "front",
                   size: tuple[int, int] = (240, 320)) -> list[Path]:
     """Videos of the first ``n`` roll-outs of repetition 0, captioned with the current query."""
-    from qdp.common.video import caption
-    from qdp.evaluation.lockstep import run_lockstep
-    from qdp.common.video import VideoWriter
-    from qdp.sim.env import AssemblyEnv
-
     furniture, spec, variants = _scene(cfg)
     out_dir = Path(out_dir)
     paths = []
@@ -350,9 +335,6 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
     ``on_step(slot, env, seed, query, obs, action)`` hook (see :func:`run_lockstep`), and return
     the episodes as dicts; nothing is written. For diagnostics that need the privileged state of
     the steps (``benchmarks/inhand_offset.py``, ``benchmarks/grasp_failures.py``)."""
-    from qdp.evaluation.lockstep import run_lockstep
-    from qdp.sim.env import AssemblyEnv
-
     furniture, spec, variants = _scene(cfg)
     results = run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),
                            make_policy_factory(cfg, spec, variants and "twisted"), [s for _, s in cfg.seeds()],
@@ -363,8 +345,6 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
 
 def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation of one row and write its results JSON to ``out``."""
-    from qdp.common.files import write_json_atomic
-
     out = Path(out)
     folder = out.with_name(out.stem + ".episodes")
     cfg_file = folder / "config.json"

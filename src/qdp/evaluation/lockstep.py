@@ -16,8 +16,10 @@ from typing import Callable
 
 import numpy as np
 
+from qdp.assembly.predicates import scene_state_from_obs, skill_succeeded, task_success
 from qdp.assembly.skills import Skill
 from qdp.evaluation.rollout import DEFAULT_SKILL_TIMEOUTS, EpisodeResult, SkillOutcome
+from qdp.expert.policy import random_assembly_order, task_queries
 
 
 @dataclass
@@ -39,8 +41,6 @@ attributed to pose estimation, otherwise to manipulation."""
 
 def default_setup(env, seed: int):
     """Reset with ``seed``, draw a random executable order with the same seed: ``(obs, queries, order)``."""
-    from qdp.expert.policy import random_assembly_order, task_queries
-
     spec = env.unwrapped.furniture
     obs, _ = env.reset(seed=seed)
     order = random_assembly_order(spec, np.random.default_rng(seed), parts=obs["parts"])
@@ -72,9 +72,6 @@ def run_lockstep(make_env: Callable[[], object], make_policy: Callable[[int], ob
     ``on_step(slot, env, seed, query, obs, action)`` sees each observation and the action about
     to be applied to it (for recording the states a policy visits).
     """
-    from qdp.assembly.predicates import scene_state_from_obs, task_success
-    from qdp.assembly.predicates import skill_succeeded
-
     timeouts = {**DEFAULT_SKILL_TIMEOUTS, **(skill_timeouts or {})}
     n_envs = max(1, min(n_envs, len(seeds)))
     runs = [_Run(make_env()) for _ in range(n_envs)]

@@ -17,12 +17,7 @@ import html
 import math
 from pathlib import Path
 
-from qdp.evaluation.reports import (
-    SKILL_ORDER,
-    ResultsError,
-    validate_curves,
-    validate_result,
-)
+from qdp.evaluation.reports import SKILL_ORDER, ResultsError, _write_atomic, validate_curves, validate_result
 
 # Okabe-Ito-like palette, safe for colour-blind readers; series keep fixed colours by name.
 SERIES_COLORS = {
@@ -492,6 +487,5 @@ def sankey_html(result: dict, path: str | Path, max_episodes: int = 100, png_nam
         + f"<tr><td>assembled</td><td colspan={3 + len(causes)}>{fl['assembled']} / {fl['episodes']}</td></tr>"
         "</table>"
     )
-    from qdp.evaluation.reports import _write_atomic
 
     return _write_atomic(path, page)

@@ -7,6 +7,7 @@ from typing import Callable
 
 import numpy as np
 
+from qdp.assembly.predicates import scene_state_from_obs, skill_succeeded, task_success
 from qdp.assembly.skills import Query, Skill
 
 DEFAULT_SKILL_TIMEOUTS = {Skill.STABILIZE: 300, Skill.GRASP: 150, Skill.INSERT: 150, Skill.SCREW: 450}
@@ -57,8 +58,6 @@ def run_task(env, policy, queries: list[Query], *, seed: int, order: list[tuple[
     judged by the shared predicate (:func:`qdp.assembly.predicates.skill_succeeded`).
     Returns the result and the last observation.
     """
-    from qdp.assembly.predicates import skill_succeeded
-
     spec = env.unwrapped.furniture
     timeouts = {**DEFAULT_SKILL_TIMEOUTS, **(skill_timeouts or {})}
     result = EpisodeResult(seed=seed, order=[(int(a), int(b)) for a, b in order])
@@ -84,7 +83,6 @@ def run_task(env, policy, queries: list[Query], *, seed: int, order: list[tuple[
         result.steps += steps
         if result.sim_unstable or (stop_on_failure and not ok):
             break
-    from qdp.assembly.predicates import scene_state_from_obs, task_success
 
     result.success = (not result.sim_unstable) and task_success(spec, scene_state_from_obs(obs))
     return result, obs

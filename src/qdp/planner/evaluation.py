@@ -32,7 +32,12 @@ import numpy as np
 
 from qdp.assembly import predicates as P
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
+from qdp.assembly.transforms import quat_to_mat, rot6d_action, wrap_angle, yaw_of
+from qdp.evaluation.rollout import run_task
+from qdp.expert.policy import ExpertPolicy
 from qdp.planner.loop import PlannerAnswerError, PlannerConfig, VlmPlanner
+from qdp.sim.core import resting_pose
+from qdp.sim.env import AssemblyEnv
 
 VARIANTS: dict[str, dict] = {
     "qdp": dict(history=3),
@@ -66,7 +71,6 @@ def true_status(spec, obs: dict) -> dict:
             legs[i] = ("held", -1)
         else:
             legs[i] = ("free", -1)
-    from qdp.assembly.transforms import wrap_angle, yaw_of
 
     T, tgt = st.part_poses[spec.part_id(spec.base)], st.stabilize_target
     sym = 2 * np.pi / spec.parts[spec.part_id(spec.base)].symmetry
@@ -112,9 +116,6 @@ def classify(q: Query | None, correct: set[Query], done: bool) -> str:
 
 # ===================================================================== perturbations
 def _hold(env, obs: dict, steps: int) -> dict:
-    from qdp.assembly.transforms import quat_to_mat
-    from qdp.assembly.transforms import rot6d_action
-
     a = rot6d_action(obs["robot"]["ee_pos"], quat_to_mat(obs["robot"]["ee_quat"]), -1.0)
     for _ in range(steps):
         obs, *_ = env.step(a)
@@ -126,9 +127,6 @@ def clear_view(env, obs: dict, steps: int = 15, lateral: bool = False) -> dict:
     in place (5 control steps), then go straight up to 0.30 m keeping the orientation, then,
     with ``lateral``, over the robot's base side to ``(0.35, 0.0, 0.30)``. ``steps`` control
     steps per leg of the motion. Not used while a leg is held (the grasp skill lifts it)."""
-    from qdp.assembly.transforms import quat_to_mat
-    from qdp.assembly.transforms import rot6d_action
-
     R = quat_to_mat(obs["robot"]["ee_quat"])
     p0 = np.asarray(obs["robot"]["ee_pos"], dtype=float)
     for _ in range(5):
@@ -148,8 +146,6 @@ def knock_leg_out(env, leg: int, x: float, y: float, yaw: float, obs: dict, sett
     """Perturbation: take ``leg`` out of its hole (thread disengaged) and stand it on the table
     at ``(x, y)`` (m, world) with ``yaw`` (rad). Returns the observation after settling."""
     import mujoco
-
-    from qdp.sim.core import resting_pose
 
     u = env.unwrapped
     sim, spec = u.sim, u.furniture
@@ -229,8 +225,6 @@ class EpisodeWorld:
         node = self.nodes[prefix]
         u.set_state(node.state)
         if kind == "leg_out":
-            from qdp.assembly.transforms import quat_to_mat, yaw_of
-
             if at is None:
                 x, y = self.initial_parts[part, :2]
                 at = (x, y, yaw_of(quat_to_mat(self.initial_parts[part, 3:7])))
@@ -249,8 +243,6 @@ class EpisodeWorld:
         key = prefix + (q,)
         if key in self.nodes:
             return self.nodes[key] is not None, key
-        from qdp.evaluation.rollout import run_task
-        from qdp.expert.policy import ExpertPolicy
 
         u = self.env.unwrapped
         start = self.nodes[prefix]
@@ -364,8 +356,6 @@ def evaluate(make_client, variants: list[str], scenarios: list[str], episodes: i
     Returns the results dictionary written as JSON (per variant and scenario: counts of each
     outcome, success rate, every episode's record).
     """
-    from qdp.sim.env import AssemblyEnv
-
     for v in variants:
         if v not in VARIANTS:
             raise ValueError(f"unknown variant {v!r}; choose from {list(VARIANTS)}")

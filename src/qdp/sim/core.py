@@ -14,9 +14,9 @@ import mujoco
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, get_furniture
-from qdp.assembly.predicates import SceneState
-from qdp.assembly.transforms import make_pose, mat_to_quat, rot_x, rot_z
-from qdp.sim.controller import OperationalSpaceController, OSCGains
+from qdp.assembly.predicates import SceneState, relative_pose, within_assembly_tolerance
+from qdp.assembly.transforms import make_pose, mat_to_quat, pose_inv, rot_x, rot_z
+from qdp.sim.controller import OSCGains, OperationalSpaceController
 from qdp.sim.robots import RobotSpec, get_robot
 from qdp.sim.scene import FixtureSpec, build_scene_xml
 from qdp.sim.thread import Threads, _body_pose
@@ -174,7 +174,6 @@ class AssemblySim:
         d.qpos[h.turn_qpos] = 0.0
         mujoco.mj_kinematics(self.model, d)
         Tn = _body_pose(d, h.nut_body)
-        from qdp.assembly.transforms import pose_inv
 
         rel = pose_inv(Tn) @ T
         table = self.threads.as_array().reshape(-1, 8)
@@ -311,8 +310,6 @@ class AssemblySim:
         Equivalent to :func:`qdp.assembly.predicates.assembled_pairs` here, since a peg cannot
         pass a hole's thread entry without engaging, but checks only engaged pairs.
         """
-        from qdp.assembly.predicates import relative_pose, within_assembly_tolerance
-
         out = {}
         base = self.part_bodies[self.spec.part_id(self.spec.base)]
         Tb = _body_pose(self.data, base)

@@ -30,7 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind
+from qdp.assembly.transforms import mat_to_quat
 from qdp.sim.robots import FOOT_BIT, PART_BIT, PEG_BIT, ROBOT_BIT, WORLD_BIT, RobotSpec
+from qdp.sim.shapes import TWIST_ANGLE, variant_mesh
 
 TAG_ORIGIN_X = 0.3015
 WORKSPACE_X = (TAG_ORIGIN_X + 0.07, TAG_ORIGIN_X + 0.37)
@@ -74,8 +76,6 @@ def _fmt(v) -> str:
 
 def _lookat_quat(pos, target) -> np.ndarray:
     """MuJoCo camera quaternion looking from ``pos`` to ``target`` with world z up."""
-    from qdp.assembly.transforms import mat_to_quat
-
     pos, target = np.asarray(pos, float), np.asarray(target, float)
     back = pos - target
     back /= np.linalg.norm(back)  # camera looks along -z
@@ -185,8 +185,6 @@ def _leg_xml(spec: FurnitureSpec, i: int, mesh_name: str, variant: str = "nomina
     col_attr = (f'contype="{PART_BIT}" conaffinity="{aff}" group="3" '
                 f'friction="{part.friction} 0.005 0.0001"')
     if variant == "twisted":
-        from qdp.sim.shapes import TWIST_ANGLE
-
         n = 4  # stacked boxes, each turned by the twist at its mid-height
         h = (top - body_bottom) / n
         cols = []
@@ -233,8 +231,6 @@ def build_scene_xml(
         cameras: static cameras; a ``wrist`` camera is always added on the hand.
         shape_variants: ``{part name: variant}`` (:mod:`qdp.sim.shapes`), e.g. a twisted leg.
     """
-    from qdp.sim.shapes import variant_mesh
-
     variants = dict(shape_variants or {})
     for name, v in variants.items():
         if name not in [p.name for p in spec.parts] or spec.part(name).kind != PartKind.LEG:
