@@ -17,6 +17,7 @@ import html
 import math
 from pathlib import Path
 
+from qdp.common.files import atomic_path
 from qdp.evaluation.reports import SKILL_ORDER, ResultsError, _write_atomic, validate_curves, validate_result
 
 # Okabe-Ito-like palette, safe for colour-blind readers; series keep fixed colours by name.
@@ -64,17 +65,9 @@ def _text(draw, xy, text, font, fill=TEXT, anchor="la"):
 
 
 def _save(img, path: str | Path) -> Path:
-    import os
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         img.save(tmp, format="PNG", optimize=True)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return Path(path)
 
 
 def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:

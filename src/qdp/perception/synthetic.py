@@ -31,6 +31,7 @@ import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind, get_furniture
 from qdp.assembly.transforms import quat_to_mat
+from qdp.common.files import atomic_path
 from qdp.perception.types import BACKGROUND_LABEL, PointCloud, robot_label
 
 CANONICAL_POINTS = 32768
@@ -109,10 +110,7 @@ def _cache_root() -> Path:
 
 def _cached(key: str, build) -> dict[str, np.ndarray]:
     """Load ``key``.npz from the cache folder, or build it (a dict of arrays) and store it
-    atomically (written to a temporary name, then renamed)."""
-    import os
-    import tempfile
-
+    atomically (:func:`qdp.common.files.atomic_path`)."""
     path = _cache_root() / f"{key}.npz"
     if path.is_file():
         try:
@@ -121,11 +119,8 @@ def _cached(key: str, build) -> dict[str, np.ndarray]:
         except (OSError, ValueError, KeyError):  # a corrupt cache file is rebuilt
             pass
     data = build()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    os.close(fd)
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **data)
-    os.replace(tmp, path)
     return data
 
 
