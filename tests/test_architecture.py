@@ -1,7 +1,9 @@
 """The package's dependency direction, read from every import of ``src/qdp`` (those inside functions too).
 
-Rooms (the sub-packages of ``qdp``) are ordered as ``/work/shared/DESIGN.md`` draws them: a room
-imports only the rooms below it. ``ROOMS`` is the one table of that order; the tests read every
+Rooms (the sub-packages of ``qdp``) are ordered as the design notes (DESIGN.md) draw them: a room
+imports only the rooms below it. One difference, by what the code does: ``training`` (the generic
+loop, its config, checkpoints) sits *below* ``policies``, whose training entry points call it.
+``ROOMS`` is the one table of that order; the tests read every
 ``import`` statement with :mod:`ast` (nothing is imported) and check
 
 * the direction of every import of a qdp module;
