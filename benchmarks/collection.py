@@ -22,7 +22,8 @@ import numpy as np  # noqa: E402
 
 
 def bare_steps_per_s(n: int = 300) -> float:
-    from qdp.sim.env import AssemblyEnv, rot6d_action
+    from qdp.sim.env import AssemblyEnv
+    from qdp.assembly.transforms import rot6d_action
 
     env = AssemblyEnv(furniture="square_table", randomness="med")
     env.reset(seed=0)
@@ -45,7 +46,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from qdp.data.collect import CollectConfig, collect
-    from qdp.evaluation.video import write_json_atomic
+    from qdp.common.files import write_json_atomic
 
     tmp = tempfile.mkdtemp(prefix="qdp-collect-")
     path = args.keep or os.path.join(tmp, "square_table.zarr")

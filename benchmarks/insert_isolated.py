@@ -28,8 +28,9 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from qdp.expert.policy import ExpertPolicy, random_assembly_order, skill_succeeded, task_queries
-    from qdp.policies.qdp import load_qdp
+    from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
+    from qdp.assembly.predicates import skill_succeeded
+    from qdp.policies.qdp.runtime import load_qdp
     from qdp.sim.env import AssemblyEnv
 
     env = AssemblyEnv(furniture="one_leg", randomness="med")
@@ -70,7 +71,7 @@ def main() -> int:
            "dropped": sum(r["dropped"] for r in tried), "episodes": rows}
     print(res["inserted"], "/", res["attempts"], "inserted;", res["dropped"], "dropped")
     if a.out:
-        from qdp.evaluation.video import write_json_atomic
+        from qdp.common.files import write_json_atomic
 
         write_json_atomic(a.out, res)
     return 0

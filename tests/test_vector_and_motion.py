@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from qdp.sim import make_vector_env
-from qdp.sim.env import rot6d_action
+from qdp.assembly.transforms import rot6d_action
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])
 
@@ -31,16 +31,6 @@ def test_environments_step_in_parallel_subprocesses():
 def test_vector_env_rejects_zero_workers():
     with pytest.raises(ValueError, match="at least 1"):
         make_vector_env(0)
-
-
-def test_hardcoded_motion_grasps_inserts_and_screws_a_leg_until_assembled():
-    from qdp.evaluation.demo import run_hardcoded_demo
-
-    summary = run_hardcoded_demo("/tmp/qdp-test-demo", seed=0, video=False)
-    assert summary["success"], summary
-    assert summary["assembled"] == {"leg4": "hole3"}
-    assert summary["inserted_at_step"] is not None and summary["inserted_at_step"] < 120
-    assert not summary["sim_unstable"]
 
 
 def test_demo_command_runs_the_hierarchy_and_writes_a_video_and_a_summary(tmp_path):

@@ -5,10 +5,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from qdp.assembly import predicates as P
 from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
-from qdp.expert.fsm import ExpertConfig, Grasp, Insert, Screw, SkillMachine, Stabilize
+from qdp.expert.config import ExpertConfig
+from qdp.expert.grasp import Grasp
+from qdp.expert.grasp_geometry import CLEARANCE_WANTED, grasp_room
+from qdp.expert.insert import Insert
+from qdp.expert.machine import SkillMachine
+from qdp.expert.screw import Screw
+from qdp.expert.stabilize import Stabilize
 
 MACHINES: dict[Skill, type[SkillMachine]] = {
     Skill.STABILIZE: Stabilize, Skill.GRASP: Grasp, Skill.INSERT: Insert, Skill.SCREW: Screw,
@@ -47,9 +52,7 @@ def order_executable(spec: FurnitureSpec, parts: np.ndarray, order: list[tuple[i
                      assembled: dict[int, int] | None = None) -> bool:
     """Whether every leg of ``order``, when its turn comes (the legs before it gone, the
     tabletop and assembled legs out of the way in the fixture corner), leaves the closing
-    fingers :data:`~qdp.expert.fsm.CLEARANCE_WANTED` of room from the legs still standing."""
-    from qdp.expert.fsm import CLEARANCE_WANTED, grasp_room
-
+    fingers :data:`~qdp.expert.grasp_geometry.CLEARANCE_WANTED` of room from the legs still standing."""
     gone = {spec.part_id(spec.base)} | set((assembled or {}).keys())
     for leg, _ in order:
         if grasp_room(spec, parts, leg, skip=gone) < CLEARANCE_WANTED:
@@ -65,18 +68,6 @@ def task_queries(spec: FurnitureSpec, order: list[tuple[int, int]], stabilize: b
     for leg, hole in order:
         out += [Query(Skill.GRASP, leg, NO_CONTACT), Query(Skill.INSERT, leg, hole), Query(Skill.SCREW, leg, hole)]
     return out
-
-
-def skill_succeeded(spec: FurnitureSpec, obs: dict, query: Query) -> bool:
-    """The shared success predicate of a query's skill, judged on the observation."""
-    st = P.scene_state_from_obs(obs)
-    if query.skill == Skill.STABILIZE:
-        return P.stabilized(spec, st)
-    if query.skill == Skill.GRASP:
-        return P.grasped(spec, st, query.part)
-    if query.skill == Skill.INSERT:
-        return P.inserted(st, query.part, query.contact)
-    return P.screwed(spec, st, query.part, query.contact)
 
 
 class ExpertPolicy:

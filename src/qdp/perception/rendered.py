@@ -10,10 +10,9 @@ the segmentation.
 
 from __future__ import annotations
 
-import numpy as np
-
 from qdp.perception.fusion import RGBDFrame
-from qdp.perception.realrig import PipelineConfig, preprocess
+from qdp.perception.realrig import PipelineConfig, PlaneConfig, preprocess
+from qdp.perception.synthetic import scene_box
 from qdp.perception.types import PointCloud
 
 STATIC_CAMERAS = ("front", "rear", "left", "right")
@@ -23,9 +22,6 @@ def simulation_pipeline(n_points: int = 4096, remove_plane: bool = False, **over
     """Pipeline settings for simulated cameras: the scene box of
     :func:`qdp.perception.synthetic.scene_box`, 5 mm voxels, no ground-plane removal by
     default (the synthetic clouds keep the table), outlier removal, FPS to ``n_points``."""
-    from qdp.perception.realrig import PlaneConfig
-    from qdp.perception.synthetic import scene_box
-
     lo, hi = scene_box()
     kw = dict(crop_min=tuple(lo), crop_max=tuple(hi), n_points=n_points, plane=PlaneConfig(remove=remove_plane))
     kw.update(overrides)
@@ -75,13 +71,3 @@ class RenderedCloud:
         frames = frames_from_env(self.env, self.cameras)
         cloud, self.last_stats = preprocess(frames, self.config, self.n_points, return_stats=True)
         return cloud
-
-
-def labels_of_points(points: np.ndarray, reference: PointCloud) -> np.ndarray:
-    """Label of each of ``points (N, 3)`` by its nearest neighbour in ``reference``."""
-    import torch
-
-    a = torch.as_tensor(points, dtype=torch.float32)
-    b = torch.as_tensor(reference.points)
-    idx = torch.cat([torch.cdist(a[s:s + 4096], b).argmin(1) for s in range(0, len(a), 4096)])
-    return reference.labels[idx.numpy()]
