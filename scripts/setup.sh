@@ -37,4 +37,7 @@ VPY=.venv/bin/python
 "$VPY" -m pip install -q -r requirements/lock.txt
 "$VPY" -m pip install -q --no-deps furniture-bench==0.1 gymnasium-robotics==1.4.2
 "$VPY" -m pip install -q --no-deps -e .
+# 5. Derived files made from the installed third-party assets (never committed): the hand geometry
+#    that synthetic clouds draw, exported from the robot description into $QDP_CACHE.
+"$VPY" -m qdp.sim.hand_geometry >/dev/null
 "$VPY" -c "import qdp.sim, mujoco, torch; print('setup: qdp ready (mujoco', mujoco.__version__, '| torch', torch.__version__ + ')')"

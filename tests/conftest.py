@@ -6,6 +6,13 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+def pytest_sessionstart(session):
+    """The derived hand geometry that synthetic clouds read (setup.sh makes it; a fresh cache may lack it)."""
+    from qdp.sim.hand_geometry import ensure_hand_file
+
+    ensure_hand_file("panda")
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -184,9 +184,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _ensure_derived_assets() -> None:
+    """Export the hand geometry perception reads when this machine's cache lacks it (once, ~1 s)."""
+    from qdp.common.cache import hand_file
+
+    if not hand_file("panda").is_file():
+        from qdp.sim.hand_geometry import ensure_hand_file
+
+        ensure_hand_file("panda")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        _ensure_derived_assets()
         return int(args.func(args))
     except (ValueError, KeyError, IndexError, FileNotFoundError) as e:
         print(f"qdp {args.command}: error: {e}", file=sys.stderr)

@@ -1,13 +1,12 @@
 """The robot hand as data: its meshes in the tool-centre frame, and their canonical surface samples.
 
 Perception does not import the simulator. The hand's visual meshes (palm and the two fingers,
-closed, in the TCP-site frame) and the fingers' opening axes are stored in
-``qdp/perception/data/<robot>_hand.npz``, exported from the simulator's robot description by
-:mod:`qdp.sim.hand_geometry` (``python -m qdp.sim.hand_geometry``; a test keeps the committed file
-equal to the export). The same file serves a real rig's cloud, since the hand is the same.
-
-The Panda meshes come from ``gymnasium-robotics``' Franka description (Apache-2.0 origin; see
-``data/README.md``).
+closed, in the TCP-site frame) and the fingers' opening axes are read from
+``$QDP_CACHE/hand/<robot>_hand.npz``, a derived file that :mod:`qdp.sim.hand_geometry` exports from
+the robot description installed with the asset packages (``python -m qdp.sim.hand_geometry``;
+``scripts/setup.sh`` runs it, and the ``qdp`` command makes it when it is missing). The meshes are
+third-party assets, so they are read from their installed package and never committed here. The
+same file serves a real rig's cloud, since the hand is the same.
 """
 
 from __future__ import annotations
@@ -15,13 +14,12 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
 from qdp.perception.meshes import CANONICAL_POINTS, cached_arrays, sample_surface
 
-DATA_DIR = Path(__file__).resolve().parent / "data"
+from qdp.common.cache import hand_file
 COMPONENTS = ("hand", "left", "right")
 _CACHE_VERSION = 2  # v1 keyed the sample by the robot description's chain.xml; v2 by the hand file
 
@@ -58,19 +56,14 @@ class HandMeshes:
                    digest=h.hexdigest()[:10])
 
 
-def hand_file(robot: str = "panda") -> Path:
-    """Path of a robot's committed hand file."""
-    return DATA_DIR / f"{robot}_hand.npz"
-
-
 @lru_cache(maxsize=4)
 def hand_meshes(robot: str = "panda") -> HandMeshes:
-    """The committed hand geometry of ``robot``."""
+    """The exported hand geometry of ``robot`` (see the module docstring)."""
     path = hand_file(robot)
     if not path.is_file():
-        known = sorted(p.name.removesuffix("_hand.npz") for p in DATA_DIR.glob("*_hand.npz"))
-        raise ValueError(f"synthetic gripper clouds exist for {known} only, got {robot!r} "
-                         f"(export one with python -m qdp.sim.hand_geometry --robot {robot})")
+        raise ValueError(f"no hand geometry for robot {robot!r} at {path}: export it from the robot "
+                         f"description with  python -m qdp.sim.hand_geometry --robot {robot}  "
+                         f"(scripts/setup.sh does this for the panda)")
     with np.load(path) as z:
         return HandMeshes.from_arrays({k: z[k] for k in z.files})
 

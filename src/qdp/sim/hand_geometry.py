@@ -4,13 +4,14 @@
 above it, so the hand reaches it as data: :func:`hand_meshes` reads the hand and finger visual
 meshes from the simulator's MuJoCo model (robot at its home pose, fingers closed) and returns
 them in the tool-centre (TCP site) frame; :func:`write_hand_file` stores them as the ``.npz``
-that :mod:`qdp.perception.hand` reads (``src/qdp/perception/data/<robot>_hand.npz``, committed).
-A test checks the committed file against this export, so a change of the robot description
-shows up as a failing test rather than as clouds drawn from a stale hand.
+that :mod:`qdp.perception.hand` reads (``$QDP_CACHE/hand/<robot>_hand.npz``). The file is derived
+from third-party meshes, so it is made on each machine from the installed package, never
+committed; :func:`ensure_hand_file` makes it when it is missing (``scripts/setup.sh`` and the
+``qdp`` command call it), and a test keeps perception's reading equal to a fresh export.
 
-Regenerate after changing the robot description::
+Make it by hand (e.g. after changing the robot description, or for another ``$QDP_CACHE``)::
 
-    python -m qdp.sim.hand_geometry            # writes src/qdp/perception/data/panda_hand.npz
+    python -m qdp.sim.hand_geometry            # writes $QDP_CACHE/hand/panda_hand.npz
 """
 
 from __future__ import annotations
@@ -23,12 +24,12 @@ import mujoco
 import numpy as np
 
 from qdp.common.files import write_bytes_atomic
+from qdp.common.cache import hand_file
 from qdp.sim.core import AssemblySim, SimConfig
 
 COMPONENTS = ("hand", "left", "right")
 """The hand's rigid pieces, in the order clouds sample them: palm, left finger, right finger."""
 
-DATA_DIR = Path(__file__).resolve().parents[1] / "perception" / "data"
 
 
 def _mesh_arrays(model, geom: int) -> tuple[np.ndarray, np.ndarray]:
@@ -83,17 +84,23 @@ def hand_meshes(robot: str = "panda") -> dict[str, np.ndarray]:
 
 
 def write_hand_file(robot: str = "panda", path: str | Path | None = None) -> Path:
-    """Write :func:`hand_meshes` as the ``.npz`` perception reads (default its data folder)."""
-    path = DATA_DIR / f"{robot}_hand.npz" if path is None else Path(path)
+    """Write :func:`hand_meshes` as the ``.npz`` perception reads (default: where it looks)."""
+    path = hand_file(robot) if path is None else Path(path)
     buf = io.BytesIO()
     np.savez_compressed(buf, **hand_meshes(robot))
     return write_bytes_atomic(path, buf.getvalue())
 
 
+def ensure_hand_file(robot: str = "panda") -> Path:
+    """The hand file perception reads, exported first if it is missing (about a second)."""
+    path = hand_file(robot)
+    return path if path.is_file() else write_hand_file(robot, path)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robot", default="panda")
-    ap.add_argument("--out", default=None, help="output .npz (default: the perception data folder)")
+    ap.add_argument("--out", default=None, help="output .npz (default: $QDP_CACHE/hand/<robot>_hand.npz)")
     a = ap.parse_args(argv)
     print(write_hand_file(a.robot, a.out))
 
