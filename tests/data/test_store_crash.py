@@ -1,0 +1,178 @@
+"""A kill at every write the store's writer makes leaves a store that opens, validates and
+resumes to the same bits as an uninterrupted run (issue 17 §2).
+
+The writer is fed recorded episodes (the session's two one_leg demonstrations and a rejected
+attempt between them), no simulation. Each kill point runs in a forked child that ``os._exit``-s
+just before write number k (for a Zarr file write it first leaves a torn temporary file, as a
+kill inside Zarr's write would); the parent then opens the store, validates every chunk,
+resumes it to the target and compares every file with the uninterrupted run's.
+"""
+
+import os
+import shutil
+import time
+import tempfile
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qdp.data import store as S
+from qdp.data.store import DemoStore, DemoWriter, StoreError
+
+KILLED = 77
+
+
+@pytest.fixture(scope="module")
+def recorded(small_store):
+    """(header, shapes, plan): the two recorded episodes with a rejected attempt between them."""
+    return load_recorded(small_store)
+
+
+def load_recorded(store_path):
+    s = DemoStore(store_path)
+    eps = []
+    for k in range(2):
+        steps = {key: v.copy() for key, v in s.episode(k).items()}
+        order = [tuple(int(x) for x in r) for r in s.episode_array("order")[k] if r[0] >= 0]
+        eps.append((steps, {"seed": int(s.episode_array("seed")[k]), "order": order, "success": True,
+                            "randomness": "low"}))
+    rejected = (None, {"seed": 1000, "order": [(1, 0)], "success": False, "randomness": "low"})
+    header = {k: s.attrs[k] for k in ("furniture", "robot", "randomness", "jitter", "collection", "expert_version")}
+    sp = s.step_specs
+    shapes = dict(n_parts=sp["part_poses"].shape[0], n_contacts=sp["contact_poses"].shape[0],
+                  state_size=sp["sim_state"].shape[0])
+    return header, shapes, [eps[0], rejected, eps[1]]
+
+
+@pytest.fixture()
+def small_chunks(monkeypatch):
+    """Chunks small enough that the two episodes cross chunk boundaries and share chunks."""
+    monkeypatch.setattr(S, "CHUNK_STEPS", 512)
+    monkeypatch.setattr(S, "META_CHUNK", 2)
+
+
+@pytest.fixture()
+def fast_tmp(tmp_path):
+    """A scratch folder in memory where there is one (the sweep makes thousands of small file
+    operations; kills do not depend on the file system), else pytest's tmp_path."""
+    shm = Path("/dev/shm")
+    if not (shm.is_dir() and os.access(shm, os.W_OK)):
+        yield tmp_path
+        return
+    d = Path(tempfile.mkdtemp(prefix="qdp-store-crash-", dir=shm))
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def feed(path, recorded, after_each=None):
+    """What ``qdp collect`` does on (re)start: open or create, skip attempted seeds, append the rest."""
+    header, shapes, plan = recorded
+    w = DemoWriter(path, header, durable=False, **shapes)
+    try:
+        done = w.attempted_seeds()
+        if after_each:
+            after_each()
+        for steps, info in plan:
+            if info["seed"] not in done:
+                w.append(steps or {}, info, keep=steps is not None)
+                if after_each:
+                    after_each()
+    finally:
+        w.close()
+
+
+def snapshot(path):
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def reference_run(path, recorded, snaps):
+    """The uninterrupted run; returns the writes before each commit point and keeps a copy of the
+    store after each (a kill point's child starts from the copy before its append)."""
+    n, marks = [0], []
+
+    def mark():
+        marks.append(n[0])
+        shutil.copytree(path, snaps / str(len(marks) - 1))
+
+    S.write_hook = lambda kind, p: n.__setitem__(0, n[0] + 1)
+    try:
+        feed(path, recorded, after_each=mark)
+    finally:
+        S.write_hook = None
+    return marks
+
+def _killer(k):
+    n = [0]
+
+    def hook(kind, path):
+        n[0] += 1
+        if n[0] == k:
+            if kind == "write":  # a kill inside Zarr's write leaves its torn temporary file
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.with_suffix(f".{uuid.uuid4().hex}.partial").write_bytes(b"\x28\xb5\x2f")
+            os._exit(KILLED)
+
+    return hook
+
+
+def run_killed_at(k, fn):
+    """Run ``fn`` in a forked child that exits just before its write number ``k``; return the exit code."""
+    pid = os.fork()
+    if pid == 0:  # child
+        code = 3
+        try:
+            S.write_hook = _killer(k)
+            fn()
+            code = 0  # finished before write k
+        except BaseException:  # noqa: BLE001
+            code = 4
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    return os.waitstatus_to_exitcode(status)
+
+
+def check_killed_state(path, ref):
+    """After a kill: no store (a kill while creating it), or one that opens and holds a prefix of
+    the reference (the writer then checks every chunk before it resumes)."""
+    if not path.exists():
+        return -1
+    s = DemoStore(path)
+    assert np.array_equal(s.attempt_array("seed"), ref.attempt_array("seed")[: s.n_attempts])
+    assert np.array_equal(s.episode_ends, ref.episode_ends[: s.n_episodes])
+    return s.n_attempts
+
+
+def test_a_kill_at_every_write_of_the_writer_resumes_to_the_same_bits(recorded, small_chunks, fast_tmp):
+    tmp_path = fast_tmp
+    t0 = time.perf_counter()
+    ref_path, snaps = tmp_path / "ref.zarr", tmp_path / "snaps"
+    marks = reference_run(ref_path, recorded, snaps)  # writes made by creation, then after each append
+    ref_files, ref = snapshot(ref_path), DemoStore(ref_path, check_chunks=True)
+    assert ref.n_episodes == 2 and ref.n_attempts == 3 and len(marks) == 4
+    # the second episode crosses a chunk boundary and shares a chunk with the first
+    assert len(ref.crc32["data/sim_state"]) == 2 and len(ref.crc32["meta/attempt_seed"]) == 2
+
+    path = tmp_path / "work" / "killed.zarr"
+    seen = set()
+    for k in range(1, marks[-1] + 1):
+        j = next(i for i, m in enumerate(marks) if m >= k)  # the phase write k belongs to (0: creation)
+
+        def start(j=j):
+            if j > 0:  # from the store as the uninterrupted run left it before this append
+                shutil.copytree(snaps / str(j - 1), path)
+            feed(path, recorded)
+
+        code = run_killed_at(k - (marks[j - 1] if j else 0), start)
+        assert code == KILLED, f"kill point {k}: child exit code {code}"
+        seen.add(check_killed_state(path, ref))
+        feed(path, recorded)  # resume to the target: the writer validates every chunk first
+        assert snapshot(path) == ref_files, f"kill point {k} of {marks[-1]}: the resumed store differs"
+        assert [p.name for p in path.parent.iterdir()] == ["killed.zarr"]  # no stray creation folder
+        shutil.rmtree(path)
+    assert seen == {-1, 0, 1, 2}  # kills while creating, and before, between and after each commit
+    print(f"{marks[-1]} kill points in {time.perf_counter() - t0:.1f} s")
