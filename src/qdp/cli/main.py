@@ -63,7 +63,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     import numpy as np
 
     from qdp.data.collect import CollectConfig, JitterConfig, collect
+    from qdp.data.store import check_out_path
 
+    check_out_path(args.out)  # StoreError (exit 2) for a regular file or a folder of other files
     cfg = CollectConfig(
         furniture=args.furniture, randomness=args.randomness, episodes=args.episodes, seed=args.seed,
         workers=args.workers, keep_failed=args.keep_failed,
@@ -194,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:  # StoreError, MissingAssetError, rendering set-up
         print(f"qdp {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:  # SIGINT; SIGTERM where a command turns it into one (qdp collect)
+        print(f"qdp {args.command}: {e or 'interrupted'}", file=sys.stderr)
+        return 128 + int(getattr(e, "signum", 2))
 
 
 if __name__ == "__main__":

@@ -5,10 +5,19 @@ expert's noise and the jitter, so an episode is a pure function of its seed. The
 is the only writer; workers return whole episodes. Killing the collection loses at most the
 episodes in flight; running the same command again skips every seed already attempted
 (kept or rejected) and continues to the target number of kept episodes.
+
+SIGTERM or SIGINT to the main process stops the collection: a commit in progress finishes first,
+the workers are terminated, and :class:`Stopped` is raised (``qdp collect`` exits 143 or 130).
+Workers also watch the main process and exit when it is gone, so even a SIGKILL of the main
+process alone leaves no worker (and so no forkserver or resource tracker) behind.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
+import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
@@ -17,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qdp.data.store import DemoStore, DemoWriter
+from qdp.data.store import DemoStore, DemoWriter, check_out_path
 
 
 @dataclass(frozen=True)
@@ -113,6 +122,102 @@ def _worker(args):
     return record_episode(cfg, seed)
 
 
+def _worker_init(main_pid: int) -> None:
+    """Workers leave SIGINT to the main process (a Ctrl-C reaches the whole process group) and
+    exit as soon as the main process is gone, however it ended (even by a SIGKILL of it alone:
+    the workers hold the forkserver's liveness pipe open, so nothing else would end them)."""
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch() -> None:
+        try:
+            import select
+
+            fd = os.pidfd_open(main_pid)
+            select.select([fd], [], [])  # readable when the process exits
+        except ProcessLookupError:
+            pass
+        except (OSError, AttributeError):  # no pidfd: poll
+            while True:
+                time.sleep(1.0)
+                try:
+                    os.kill(main_pid, 0)
+                except ProcessLookupError:
+                    break
+                except PermissionError:
+                    pass
+        os._exit(1)
+
+    threading.Thread(target=watch, name="qdp-main-watch", daemon=True).start()
+
+
+class Stopped(KeyboardInterrupt):
+    """The collection was stopped by SIGTERM or SIGINT; what was committed stays committed."""
+
+    def __init__(self, signum: int, message: str = ""):
+        super().__init__(message or f"stopped by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+class _StopOnSignals:
+    """SIGTERM and SIGINT raise :class:`Stopped` in the main thread, but never inside a commit:
+    one that arrives during :meth:`commit` is raised when the commit is done."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.pending: int | None = None
+        self.committing = False
+        self.saved: dict = {}
+
+    def _handler(self, signum, frame):
+        if self.committing:
+            self.pending = signum
+        else:
+            raise Stopped(signum)
+
+    def __enter__(self):
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self.saved[s] = signal.signal(s, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self.saved.items():
+            signal.signal(s, h)
+        return False
+
+    @contextlib.contextmanager
+    def commit(self):
+        self.committing = True
+        try:
+            yield
+        finally:
+            self.committing = False
+        if self.pending is not None:
+            raise Stopped(self.pending)
+
+
+def _end_pool(pool) -> None:
+    """Terminate the workers now (the episodes in flight are lost; nothing committed is)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+                p.join(timeout=5)
+    # the executor's manager thread sees its workers gone and ends; wait for it so that nothing
+    # of the pool is left for the interpreter's exit handlers
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
 def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
     """Collect until the store at ``out`` holds ``cfg.episodes`` kept episodes.
 
@@ -123,6 +228,7 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
     from qdp.expert.fsm import EXPERT_VERSION
     from qdp.sim.env import AssemblyEnv
 
+    check_out_path(out)  # a bad output path fails before the simulator is built
     probe = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness, robot=cfg.robot)
     spec = probe.furniture
     header = {
@@ -154,26 +260,44 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     attempted = kept = steps_total = successes = 0
     workers = max(1, cfg.workers)
-    if workers == 1:
-        while writer.n_episodes < cfg.episodes:
-            steps, info = record_episode(cfg, next(gen))
+    stop = _StopOnSignals()
+
+    def commit(steps, info):
+        nonlocal attempted, kept, steps_total, successes
+        with stop.commit():
             attempted, kept, steps_total, successes = _commit(writer, cfg, steps, info, bar, t0,
                                                               attempted, kept, steps_total, successes)
-    else:
-        ctx = get_context("forkserver")
-        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            inflight = set()
-            while writer.n_episodes < cfg.episodes or inflight:
-                while writer.n_episodes + len(inflight) < cfg.episodes + (workers - 1) and len(inflight) < 2 * workers \
-                        and writer.n_episodes < cfg.episodes:
-                    inflight.add(pool.submit(_worker, (cfg, next(gen))))
-                finished, inflight = wait(inflight, return_when=FIRST_COMPLETED)
-                for f in finished:
-                    steps, info = f.result()
-                    if writer.n_episodes >= cfg.episodes:
-                        continue  # target reached by episodes that finished first
-                    attempted, kept, steps_total, successes = _commit(writer, cfg, steps, info, bar, t0,
-                                                                      attempted, kept, steps_total, successes)
+
+    try:
+        with stop:
+            if workers == 1:
+                while writer.n_episodes < cfg.episodes:
+                    commit(*record_episode(cfg, next(gen)))
+            else:
+                ctx = get_context("forkserver")
+                pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                           initargs=(os.getpid(),))
+                try:
+                    inflight = set()
+                    while writer.n_episodes < cfg.episodes or inflight:
+                        while writer.n_episodes + len(inflight) < cfg.episodes + (workers - 1) \
+                                and len(inflight) < 2 * workers and writer.n_episodes < cfg.episodes:
+                            inflight.add(pool.submit(_worker, (cfg, next(gen))))
+                        finished, inflight = wait(inflight, return_when=FIRST_COMPLETED)
+                        for f in finished:
+                            steps, info = f.result()
+                            if writer.n_episodes >= cfg.episodes:
+                                continue  # target reached by episodes that finished first
+                            commit(steps, info)
+                except BaseException:
+                    _end_pool(pool)
+                    raise
+                pool.shutdown(wait=True)
+    except Stopped as e:
+        raise Stopped(e.signum, f"stopped by {signal.Signals(e.signum).name}: {out} holds {writer.n_episodes} "
+                                f"committed episodes; run the same command again to resume") from None
+    finally:
+        writer.close()
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
