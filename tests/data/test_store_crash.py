@@ -176,3 +176,106 @@ def test_a_kill_at_every_write_of_the_writer_resumes_to_the_same_bits(recorded, 
         shutil.rmtree(path)
     assert seen == {-1, 0, 1, 2}  # kills while creating, and before, between and after each commit
     print(f"{marks[-1]} kill points in {time.perf_counter() - t0:.1f} s")
+
+
+def _first_chunk(store, name):
+    f = store / name / "c"
+    while f.is_dir():
+        f = sorted(f.iterdir())[0]
+    return f
+
+
+@pytest.mark.parametrize("array,damage", [("data/sim_state", "truncate"), ("data/action", "truncate"),
+                                          ("data/ee_pos", "flip"), ("meta/episode_ends", "delete"),
+                                          ("meta/attempt_seed", "truncate")])
+def test_a_corrupt_store_is_never_written_to_and_the_error_names_file_and_array(
+        recorded, small_store, tmp_path, array, damage):
+    path = tmp_path / "corrupt.zarr"
+    shutil.copytree(small_store, path)
+    chunk = _first_chunk(path, array)
+    raw = chunk.read_bytes()
+    if damage == "truncate":
+        chunk.write_bytes(raw[: len(raw) // 2])
+    elif damage == "flip":  # still decodes (zstd without checksums): only the CRC can tell
+        b = bytearray(raw)
+        b[len(b) // 2] ^= 0x01
+        chunk.write_bytes(bytes(b))
+    else:
+        chunk.unlink()
+    before = snapshot(path)
+    with pytest.raises(StoreError) as e:
+        feed(path, recorded)
+    msg = str(e.value)
+    assert str(chunk) in msg and f"of {array} " in msg and "corrupt" in msg, msg
+    assert snapshot(path) == before
+    with pytest.raises(StoreError, match=array):
+        DemoStore(path, check_chunks=True)
+
+
+def test_qdp_collect_refuses_a_corrupt_store_with_one_line(small_store, tmp_path, capsys):
+    from qdp.cli.main import main
+
+    path = tmp_path / "corrupt.zarr"
+    shutil.copytree(small_store, path)
+    chunk = _first_chunk(path, "data/action")
+    chunk.write_bytes(chunk.read_bytes()[:40])
+    before = snapshot(path)
+    code = main(["collect", "--furniture", "one_leg", "--randomness", "low", "--episodes", "3", "--workers", "1",
+                 "--quiet", "--out", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and str(chunk) in err and "data/action" in err, err
+    assert snapshot(path) == before
+
+
+def test_a_store_of_schema_version_1_gets_a_clear_message(small_store, tmp_path):
+    import json
+
+    path = tmp_path / "v1.zarr"
+    shutil.copytree(small_store, path)
+    meta = json.loads((path / "zarr.json").read_text())
+    meta["attributes"]["schema_version"] = 1
+    del meta["attributes"]["commit"]
+    (path / "zarr.json").write_text(json.dumps(meta))
+    with pytest.raises(StoreError, match="schema version 1.*no commit record.*re-collect"):
+        DemoStore(path)
+
+
+def test_the_writer_locks_the_store_against_a_second_writer(recorded, tmp_path):
+    header, shapes, _ = recorded
+    w = DemoWriter(tmp_path / "s.zarr", header, **shapes)
+    with pytest.raises(StoreError, match="another process"):
+        DemoWriter(tmp_path / "s.zarr", header, **shapes)
+    w.close()
+    DemoWriter(tmp_path / "s.zarr", header, **shapes).close()
+
+
+@pytest.mark.slow
+def test_sigkill_of_qdp_collect_right_after_a_commit_resumes_to_the_uninterrupted_bits(small_store, tmp_path):
+    """A real SIGKILL (of the process group) as soon as the first episode is committed, when the
+    old store lost that episode's attempt seed; the resumed store equals the session's store,
+    collected by the same command uninterrupted, file for file."""
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    path = tmp_path / "killed.zarr"
+    cmd = [sys.executable, "-m", "qdp.cli.main", "collect", "--furniture", "one_leg", "--randomness", "low",
+           "--episodes", "2", "--seed", "0", "--workers", "1", "--quiet", "--out", str(path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            try:
+                if json.loads((path / "zarr.json").read_text())["attributes"]["commit"]["episodes"] >= 1:
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    killed = DemoStore(path, check_chunks=True)
+    assert killed.n_episodes == 1 and killed.attempt_array("seed").tolist() == [0]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+    assert snapshot(path) == snapshot(small_store)

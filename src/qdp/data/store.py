@@ -310,6 +310,8 @@ class DemoStore:
                                  f"{rows[name]} rows of {name}")
         if check_chunks:
             self.verify_arrays()
+        else:  # the index every read goes through: always checked (it is small)
+            self.verify_arrays(["meta/episode_ends"])
         ends = self._read(self.arrays["meta/episode_ends"], "meta/episode_ends", slice(0, E))
         if len(ends) and (np.any(np.diff(ends) <= 0) or ends[0] <= 0 or int(ends[-1]) != T):
             raise StoreError(f"{self.path} is malformed: meta/episode_ends is not strictly increasing up to the "
