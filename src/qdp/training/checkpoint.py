@@ -7,9 +7,18 @@ A checkpoint is a folder::
     ema.safetensors      EMA weights (training checkpoints, when EMA is on)
     optim.safetensors    optimiser tensors (training checkpoints), param groups in meta.json
 
-It is written to a temporary sibling and renamed into place, so a crash or a kill leaves either
-the previous checkpoint or the new one, never half of one. Loading checks the kind and schema
-version and wraps unreadable or truncated files in :class:`CheckpointError` with the path.
+How a checkpoint is committed. Every file is written into a temporary sibling folder
+(``<name>.tmp``), ``meta.json`` last, each ``fsync``-ed, then the folder itself. A new checkpoint
+is committed by one ``rename`` of that folder to ``<name>``. One that replaces an existing
+checkpoint (``qdp train``'s exported ``model/``, a re-run step) is committed by one atomic
+exchange of the two folders (Linux ``renameat2(RENAME_EXCHANGE)``), after which the old one, now
+at ``<name>.tmp``, is removed. So a kill at any instant leaves ``<name>`` holding the previous
+checkpoint or the new one, whole. Where the exchange is not available the old folder is first
+moved to ``<name>.old``; a kill between the two renames leaves no ``<name>``, and the next load or
+save moves ``<name>.old`` back. A stale ``<name>.tmp`` is removed by the next save. (Training
+runs then point ``checkpoints/latest.txt`` at the new folder by an atomic replace, so a kill
+before that resumes from the previous checkpoint.) Loading checks the kind and schema version
+and wraps unreadable or truncated files in :class:`CheckpointError` with the path.
 """
 
 from __future__ import annotations
@@ -17,12 +26,66 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
+from qdp.common.files import fsync_dir
+
 CHECKPOINT_SCHEMA = 1
+
+# Test instrumentation: when set, called as ``hook(kind, path)`` just before every change
+# :func:`save_checkpoint` makes on disk (kind: "write", "rename", "exchange", "move-old",
+# "remove-old"); a test makes the process exit there.
+write_hook: Callable[[str, Path], None] | None = None
+
+
+def _fire(kind: str, path: Path) -> None:
+    h = write_hook
+    if h is not None:
+        h(kind, path)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``); False where the OS or
+    the file system cannot."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import errno
+
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if fn(AT_FDCWD, os.fsencode(str(a)), AT_FDCWD, os.fsencode(str(b)), RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, f"cannot exchange {a} and {b}: {os.strerror(err)}")
+
+
+def recover(path: str | Path) -> None:
+    """Finish a replacement a kill interrupted where the atomic exchange was unavailable:
+    ``<name>`` missing and ``<name>.old`` whole means the old checkpoint goes back."""
+    path = Path(path)
+    old = path.with_name(path.name + ".old")
+    if not path.exists() and (old / "meta.json").is_file():
+        os.rename(old, path)
+        fsync_dir(path.parent)
+
+
+def _fsync(f: Path) -> None:
+    fd = os.open(str(f), os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 class CheckpointError(RuntimeError):
@@ -50,40 +113,63 @@ def _unflatten_optim(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
 
 def save_checkpoint(path: str | Path, meta: dict[str, Any], model: dict[str, torch.Tensor],
                     ema: dict[str, torch.Tensor] | None = None, optim: dict | None = None) -> Path:
-    """Write a checkpoint folder atomically (replacing an existing one at ``path``)."""
+    """Write a checkpoint folder atomically (replacing an existing one at ``path``); see the
+    module's docstring for how it is committed."""
     from safetensors.torch import save_file
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    recover(path)
     tmp = path.with_name(path.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    old = path.with_name(path.name + ".old")
+    for stale in (tmp, old) if path.exists() else (tmp,):  # left by a kill
+        if stale.exists():
+            shutil.rmtree(stale)
     tmp.mkdir()
     meta = {"schema_version": CHECKPOINT_SCHEMA, **meta}
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.items()}, str(tmp / "model.safetensors"))
+    files = [("model.safetensors", {k: v.detach().cpu().contiguous() for k, v in model.items()})]
     if ema is not None:
-        save_file({k: v.detach().cpu().contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
+        files.append(("ema.safetensors", {k: v.detach().cpu().contiguous() for k, v in ema.items()}))
     if optim is not None:
         t, m = _flatten_optim(optim)
-        save_file(t, str(tmp / "optim.safetensors"))
+        files.append(("optim.safetensors", t))
         meta["optimizer"] = m
-    with open(tmp / "meta.json", "w") as f:
+    for name, tensors in files:
+        _fire("write", tmp / name)
+        save_file(tensors, str(tmp / name))
+        _fsync(tmp / name)
+    _fire("write", tmp / "meta.json")
+    with open(tmp / "meta.json", "w") as f:  # last: a folder with meta.json is whole
         json.dump(meta, f, indent=1)
         f.flush()
         os.fsync(f.fileno())
-    old = path.with_name(path.name + ".old")
-    if path.exists():
-        if old.exists():
+    fsync_dir(tmp)
+    if not path.exists():
+        _fire("rename", path)
+        os.rename(tmp, path)
+    else:
+        _fire("exchange", path)
+        if _exchange(tmp, path):  # path: the new checkpoint; tmp: the old one
+            fsync_dir(path.parent)
+            _fire("remove-old", tmp)
+            shutil.rmtree(tmp)
+        else:
+            if old.exists():
+                shutil.rmtree(old)
+            _fire("move-old", old)
+            os.replace(path, old)
+            _fire("rename", path)
+            os.replace(tmp, path)
+            fsync_dir(path.parent)
+            _fire("remove-old", old)
             shutil.rmtree(old)
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old.exists():
-        shutil.rmtree(old)
+    fsync_dir(path.parent)
     return path
 
 
 def read_meta(path: str | Path, kind: str | None = None) -> dict:
     path = Path(path)
+    recover(path)
     f = path / "meta.json"
     if not f.is_file():
         raise CheckpointError(f"{path} is not a qdp checkpoint (no meta.json); check the path")
@@ -105,6 +191,7 @@ def read_meta(path: str | Path, kind: str | None = None) -> dict:
 def load_tensors(path: str | Path, name: str = "model") -> dict[str, torch.Tensor]:
     from safetensors.torch import load_file
 
+    recover(path)
     f = Path(path) / f"{name}.safetensors"
     if not f.is_file():
         raise CheckpointError(f"{f} is missing; the checkpoint is incomplete")
