@@ -53,21 +53,6 @@ def small_chunks(monkeypatch):
     monkeypatch.setattr(S, "META_CHUNK", 2)
 
 
-@pytest.fixture()
-def fast_tmp(tmp_path):
-    """A scratch folder in memory where there is one (the sweep makes thousands of small file
-    operations; kills do not depend on the file system), else pytest's tmp_path."""
-    shm = Path("/dev/shm")
-    if not (shm.is_dir() and os.access(shm, os.W_OK)):
-        yield tmp_path
-        return
-    d = Path(tempfile.mkdtemp(prefix="qdp-store-crash-", dir=shm))
-    try:
-        yield d
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
-
-
 def feed(path, recorded, after_each=None):
     """What ``qdp collect`` does on (re)start: open or create, skip attempted seeds, append the rest."""
     header, shapes, plan = recorded
@@ -147,35 +132,65 @@ def check_killed_state(path, ref):
     return s.n_attempts
 
 
-def test_a_kill_at_every_write_of_the_writer_resumes_to_the_same_bits(recorded, small_chunks, fast_tmp):
-    tmp_path = fast_tmp
+@pytest.fixture(scope="module")
+def reference(recorded, tmp_path_factory):
+    """The uninterrupted run at CHUNK_STEPS 512, META_CHUNK 2 (so the second episode crosses a
+    chunk boundary and shares a chunk with the first): its write counts at each commit, copies
+    of the store after each commit, its files."""
+    mp = pytest.MonkeyPatch()
+    mp.setattr(S, "CHUNK_STEPS", 512)
+    mp.setattr(S, "META_CHUNK", 2)
+    shm = Path("/dev/shm")
+    root = Path(tempfile.mkdtemp(prefix="qdp-store-crash-", dir=shm if shm.is_dir() and os.access(shm, os.W_OK)
+                                 else tmp_path_factory.mktemp("crash")))
+    try:
+        marks = reference_run(root / "ref.zarr", recorded, root / "snaps")
+        ref = DemoStore(root / "ref.zarr", check_chunks=True)
+        assert ref.n_episodes == 2 and ref.n_attempts == 3 and len(marks) == 4
+        assert len(ref.crc32["data/sim_state"]) == 2 and len(ref.crc32["meta/attempt_seed"]) == 2
+        yield root, marks, ref, snapshot(root / "ref.zarr")
+    finally:
+        mp.undo()
+        shutil.rmtree(root, ignore_errors=True)
+
+
+# the writes of: creating the store, the first episode, the rejected attempt, the second episode
+# (which crosses a chunk boundary and rewrites the chunk it shares with the first)
+PHASES = [pytest.param(0, id="create"), pytest.param(1, id="episode-1", marks=pytest.mark.slow),
+          pytest.param(2, id="rejected-attempt"), pytest.param(3, id="episode-2")]
+
+
+@pytest.mark.parametrize("phase", PHASES)
+def test_a_kill_at_every_write_of_the_writer_resumes_to_the_same_bits(recorded, reference, small_chunks, phase):
     t0 = time.perf_counter()
-    ref_path, snaps = tmp_path / "ref.zarr", tmp_path / "snaps"
-    marks = reference_run(ref_path, recorded, snaps)  # writes made by creation, then after each append
-    ref_files, ref = snapshot(ref_path), DemoStore(ref_path, check_chunks=True)
-    assert ref.n_episodes == 2 and ref.n_attempts == 3 and len(marks) == 4
-    # the second episode crosses a chunk boundary and shares a chunk with the first
-    assert len(ref.crc32["data/sim_state"]) == 2 and len(ref.crc32["meta/attempt_seed"]) == 2
-
-    path = tmp_path / "work" / "killed.zarr"
+    root, marks, ref, ref_files = reference
+    path = root / f"work{phase}" / "killed.zarr"
+    first = marks[phase - 1] + 1 if phase else 1
     seen = set()
-    for k in range(1, marks[-1] + 1):
-        j = next(i for i, m in enumerate(marks) if m >= k)  # the phase write k belongs to (0: creation)
-
-        def start(j=j):
-            if j > 0:  # from the store as the uninterrupted run left it before this append
-                shutil.copytree(snaps / str(j - 1), path)
+    for k in range(first, marks[phase] + 1):
+        def start():
+            if phase > 0:  # from the store as the uninterrupted run left it before this append
+                shutil.copytree(root / "snaps" / str(phase - 1), path)
             feed(path, recorded)
 
-        code = run_killed_at(k - (marks[j - 1] if j else 0), start)
+        code = run_killed_at(k - first + 1, start)
         assert code == KILLED, f"kill point {k}: child exit code {code}"
         seen.add(check_killed_state(path, ref))
-        feed(path, recorded)  # resume to the target: the writer validates every chunk first
-        assert snapshot(path) == ref_files, f"kill point {k} of {marks[-1]}: the resumed store differs"
+        if phase == 0:
+            # nothing was created: a new writer creates the empty store the uninterrupted run began
+            # with, from which that run is the resume (the other phases resume to the target)
+            header, shapes, _ = recorded
+            DemoWriter(path, header, durable=False, **shapes).close()
+            assert snapshot(path) == snapshot(root / "snaps" / "0"), f"kill point {k}: the new store differs"
+        else:
+            feed(path, recorded)  # resume to the target: the writer validates every chunk first
+            assert snapshot(path) == ref_files, f"kill point {k} of {marks[-1]}: the resumed store differs"
         assert [p.name for p in path.parent.iterdir()] == ["killed.zarr"]  # no stray creation folder
         shutil.rmtree(path)
-    assert seen == {-1, 0, 1, 2}  # kills while creating, and before, between and after each commit
-    print(f"{marks[-1]} kill points in {time.perf_counter() - t0:.1f} s")
+    # a kill while creating leaves no store (the hidden folder it was built in goes at the next
+    # creation); one in an append leaves the previous commit
+    assert seen == ({-1} if phase == 0 else {phase - 1})
+    print(f"phase {phase}: {marks[phase] - first + 1} kill points in {time.perf_counter() - t0:.1f} s")
 
 
 def _first_chunk(store, name):
