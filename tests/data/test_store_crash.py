@@ -294,3 +294,13 @@ def test_sigkill_of_qdp_collect_right_after_a_commit_resumes_to_the_uninterrupte
     assert killed.n_episodes == 1 and killed.attempt_array("seed").tolist() == [0]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600)
     assert snapshot(path) == snapshot(small_store)
+
+
+def test_an_empty_folder_becomes_the_store_and_a_store_is_resumed(recorded, tmp_path):
+    header, shapes, plan = recorded
+    out = tmp_path / "made_by_hand"
+    out.mkdir()
+    DemoWriter(out, header, **shapes).close()
+    s = DemoStore(out, check_chunks=True)
+    assert s.n_episodes == 0 and s.n_attempts == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["made_by_hand"]

@@ -12,12 +12,12 @@ cuts screw segments to 50 steps for encoder training).
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from qdp.assembly.skills import Skill
+from qdp.common.files import write_json_atomic
 from qdp.data.store import DemoStore
 
 
@@ -162,9 +162,7 @@ def load_or_compute_stats(store_path: str | Path, keys: list[str]) -> dict:
         except (json.JSONDecodeError, KeyError):
             pass  # unreadable: recompute below
     st = compute_stats(store, sorted(set(keys) | set(_keys_in(p))))
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(st))
-    os.replace(tmp, p)
+    write_json_atomic(p, st, indent=None)
     return st
 
 

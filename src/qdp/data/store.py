@@ -481,10 +481,12 @@ class DemoWriter:
         fd = os.open(str(self.path), os.O_RDONLY)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except BlockingIOError:
             os.close(fd)
             raise StoreError(f"{self.path} is being written by another process; wait for it to finish or "
                              f"use another output path") from None
+        except OSError:  # a file system without locks: go on unlocked
+            pass
         self._lock_fd = fd
 
     def close(self) -> None:
