@@ -520,8 +520,6 @@ class DemoWriter:
         self._arrays = _reopen(self.root, list(existing.arrays))
 
     def _create(self, header: dict) -> None:
-        from qdp import SIM_VERSION, __version__
-
         parent, name = self.path.parent, self.path.name
         try:
             parent.mkdir(parents=True, exist_ok=True)
@@ -531,6 +529,28 @@ class DemoWriter:
         tmp = parent / f".{name}{_CREATING}{os.getpid()}"
         if tmp.exists():
             shutil.rmtree(tmp)
+        try:
+            self._build(tmp, header)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        _fire("create-rename", self.path)
+        try:
+            os.rename(tmp, self.path)  # atomic; replaces an empty folder, fails on a non-empty one
+        except OSError as e:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise StoreError(f"cannot create {self.path} ({e.strerror or e}): another process may have created "
+                             f"it meanwhile") from None
+        if self.durable:
+            fsync_dir(parent)
+        self._lock()
+        self.root = self._open_group(self.path, "r+")
+        self._arrays = _reopen(self.root, self._names())
+
+    def _build(self, tmp: Path, header: dict) -> None:
+        """The empty store, with its commit record, in the hidden folder ``tmp``."""
+        from qdp import SIM_VERSION, __version__
+
         root = self._open_group(tmp, "w-")
         for k, s in self.steps.items():
             root.create_array(f"data/{k}", shape=(0,) + s.shape, chunks=(CHUNK_STEPS,) + s.shape, dtype=s.dtype)
@@ -556,18 +576,6 @@ class DemoWriter:
                     _fsync_file(f)
             for d in [tmp, *[d for d in tmp.rglob("*") if d.is_dir()]]:
                 fsync_dir(d)
-        _fire("create-rename", self.path)
-        try:
-            os.rename(tmp, self.path)  # atomic; replaces an empty folder, fails on a non-empty one
-        except OSError as e:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise StoreError(f"cannot create {self.path} ({e.strerror or e}): another process may have created "
-                             f"it meanwhile") from None
-        if self.durable:
-            fsync_dir(parent)
-        self._lock()
-        self.root = self._open_group(self.path, "r+")
-        self._arrays = _reopen(self.root, self._names())
 
     def _names(self) -> list[str]:
         return ([f"data/{k}" for k in self.steps] + [f"meta/episode_{k}" for k in self.eps]
