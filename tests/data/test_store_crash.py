@@ -304,3 +304,39 @@ def test_an_empty_folder_becomes_the_store_and_a_store_is_resumed(recorded, tmp_
     s = DemoStore(out, check_chunks=True)
     assert s.n_episodes == 0 and s.n_attempts == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["made_by_hand"]
+
+
+@pytest.mark.slow
+def test_a_kill_at_every_write_of_the_recovery_resumes_to_the_same_bits(recorded, reference, small_chunks):
+    """The recovery of a store killed just before its last commit (every array holds rows past
+    the commit, chunks shared with committed rows rewritten) is itself killed at each write."""
+    root, marks, ref, ref_files = reference
+    dead = root / "dead" / "killed.zarr"
+
+    def to_last_commit():
+        shutil.copytree(root / "snaps" / "2", dead)
+        feed(dead, recorded)
+
+    assert run_killed_at(marks[3] - marks[2] - 1, to_last_commit) == KILLED  # just before its commit
+    assert DemoStore(dead).n_attempts == 2 and DemoStore(dead).root["data/action"].shape[0] > ref.episode_ends[0]
+    header, shapes, _ = recorded
+    probe = root / "probe" / "killed.zarr"
+    shutil.copytree(dead, probe)
+    n = [0]
+    S.write_hook = lambda kind, p: n.__setitem__(0, n[0] + 1)
+    try:
+        DemoWriter(probe, header, durable=False, **shapes).close()  # the recovery alone
+    finally:
+        S.write_hook = None
+    assert n[0] > 20
+    path = root / "rec" / "killed.zarr"
+    for k in range(1, n[0] + 1):
+        def start():
+            shutil.copytree(dead, path)
+            DemoWriter(path, header, durable=False, **shapes).close()
+
+        assert run_killed_at(k, start) == KILLED
+        assert check_killed_state(path, ref) == 2
+        feed(path, recorded)
+        assert snapshot(path) == ref_files, f"recovery kill point {k} of {n[0]}: the resumed store differs"
+        shutil.rmtree(path)
