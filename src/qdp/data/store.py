@@ -549,7 +549,6 @@ class DemoWriter:
 
     def _build(self, tmp: Path, header: dict) -> None:
         """The empty store, with its commit record, in the hidden folder ``tmp``."""
-
         root = self._open_group(tmp, "w-")
         for k, s in self.steps.items():
             root.create_array(f"data/{k}", shape=(0,) + s.shape, chunks=(CHUNK_STEPS,) + s.shape, dtype=s.dtype)
