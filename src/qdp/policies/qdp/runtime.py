@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from qdp.assembly.furniture import FurnitureSpec, get_furniture
-from qdp.assembly.skills import Query, Skill
+from qdp.assembly.skills import SKILL_TIMEOUTS, Query, Skill
 from qdp.policies.qdp.decoder import SkillDecoder
 from qdp.policies.qdp.encoder import QueryCentricEncoder
 from qdp.policies.qdp.states import condition_vector, ee_state, folded_heading, queried_targets, swing_axis
@@ -71,8 +71,7 @@ class TerminalConfig:
     the thread has caught, otherwise often let go of the leg above the tabletop or beside the
     hole, and a fallen leg is lost to the whole task. Held, the leg goes up with the hand when
     the decoder backs off, and the decoder tries again from there."""
-    timeouts: dict = field(default_factory=lambda: {Skill.STABILIZE: 300, Skill.GRASP: 150, Skill.INSERT: 150,
-                                                    Skill.SCREW: 450})
+    timeouts: dict = field(default_factory=lambda: dict(SKILL_TIMEOUTS))
 
 
 class _Slot:
