@@ -4,7 +4,7 @@
 
 Every planner variant (qdp, w/o VLM-PC, w/o marks, w/o history, n = 0..5) on the same seeded
 square_table episodes, nominal and perturbed; skills executed by the scripted expert with
-restore-and-retry, memoised on the executed query sequence (see qdp.planner.evaluation).
+restore-and-retry, memoised on the executed query sequence (see qdp.planner.benchmark).
 ``--backend openai --base-url ... --model ...`` runs the same experiment against a real VLM.
 """
 

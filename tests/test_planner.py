@@ -12,13 +12,9 @@ import pytest
 
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
 from qdp.planner import schema as S
-from qdp.planner.evaluation import (
-    EpisodeWorld,
-    classify,
-    correct_queries,
-    plot_results,
-    write_episode_report,
-)
+from qdp.planner.benchmark import EpisodeWorld
+from qdp.planner.oracle import classify, correct_queries
+from qdp.planner.report import plot_results, write_episode_report
 from qdp.planner.loop import PlannerAnswerError, PlannerConfig, VlmPlanner
 from qdp.planner.marks import MarkTracker, draw_marks, linear_assignment
 from qdp.planner.segmenter import Sam2Segmenter, SimSegmenter
@@ -338,7 +334,7 @@ def test_vlm_pc_replans_after_a_perturbation_and_history_matters(env, tmp_path):
 
 
 def _rec(world):
-    from qdp.planner.evaluation import EpisodeRecord
+    from qdp.planner.benchmark import EpisodeRecord
 
     return EpisodeRecord(world.seed, world.scenario, "qdp", "in progress")
 

@@ -27,7 +27,8 @@ from typing import Protocol
 
 import numpy as np
 
-from qdp.assembly.skills import Query, Skill
+from qdp.assembly.skills import SKILL_TIMEOUTS, Query, Skill
+from qdp.planner.benchmark import query_name
 
 OUTCOMES = ("success", "planner_done", "invalid_answer", "no_progress", "query_limit", "step_limit", "sim_unstable")
 """How an episode ends: ``success`` (the planner said done and the furniture is assembled),
@@ -46,7 +47,7 @@ class AgentConfig:
         max_queries: planner decisions per episode (a square_table needs 13 without failures).
         max_steps: control steps per episode (10 Hz; the scripted expert needs ~1200–1400 for a
             square_table).
-        skill_timeouts: control-step budget per skill (default: :data:`DEFAULT_SKILL_TIMEOUTS`).
+        skill_timeouts: control-step budget per skill (default: :data:`qdp.assembly.skills.SKILL_TIMEOUTS`).
         clear_view: move the empty hand up out of the image before the planner looks.
         track_every: during grasp and insert (the skills that carry a leg far) give the planner's
             mask tracker a frame every this many steps, so mark ids stay with their parts (0: never).
@@ -130,14 +131,6 @@ class EpisodeObserver(Protocol):
     def on_skill_end(self, record: QueryRecord, env, obs: dict) -> None: ...
 
 
-def query_name(spec, q: Query | None) -> str:
-    """``"insert leg1 -> hole2"`` (part and contact names)."""
-    if q is None:
-        return "done"
-    out = f"{Skill(q.skill).name.lower()} {spec.parts[q.part].name}"
-    return out + (f" -> {spec.contacts[q.contact].name}" if q.contact >= 0 else "")
-
-
 def legs_assembled(spec, obs: dict) -> int:
     """Number of the furniture's target legs assembled (screwed tight), in distinct holes."""
     from qdp.assembly.predicates import assembled_pairs, scene_state_from_obs
@@ -163,89 +156,110 @@ class HierarchicalAgent:
     def run_episode(self, env, seed: int, options: dict | None = None,
                     observer: EpisodeObserver | None = None) -> HierarchyEpisode:
         """Reset ``env`` with ``seed`` and run the hierarchy until the episode ends."""
-        from qdp.evaluation.rollout import DEFAULT_SKILL_TIMEOUTS
-        from qdp.expert.policy import skill_succeeded
-        from qdp.planner.evaluation import clear_view
+        from qdp.evaluation.runner import PolicyBatch, run_episodes
+
+        job = _HierarchyRun(self, seed, options, observer)
+        (ep,) = run_episodes([env], PolicyBatch.of(self.low), [job])
+        self.last_obs = job.last_obs  # the final observation, for a closing picture
+        return ep
+
+
+class _HierarchyRun:
+    """One hierarchy episode as the runner's :class:`~qdp.evaluation.runner.Episode`: the planner
+    names each query, the low level is reset per query, the hand clears the view after a skill."""
+
+    def __init__(self, agent: HierarchicalAgent, seed: int, options: dict | None, observer):
+        self.agent, self.seed, self.options, self.observer = agent, int(seed), options, observer
+        self.cfg = agent.config
+        self.timeouts = {**SKILL_TIMEOUTS, **(self.cfg.skill_timeouts or {})}
+
+    def begin(self, slot: int, env, policies) -> dict:
         from qdp.planner.loop import PlannerAnswerError
 
-        t0 = time.perf_counter()
-        cfg = self.config
-        u = env.unwrapped
-        spec = u.furniture
-        cam = self.planner.config.camera
-        timeouts = {**DEFAULT_SKILL_TIMEOUTS, **(cfg.skill_timeouts or {})}
-        obs, _ = env.reset(seed=seed, options=options)
-        ep = HierarchyEpisode(seed, spec.name, "query_limit", False, 0, len(spec.targets), 0)
+        self.t0 = time.perf_counter()
+        self.env, self.u = env, env.unwrapped
+        self.spec = self.u.furniture
+        self.cam = self.agent.planner.config.camera
+        self.low = policies.instance(slot)
+        self.k, self.stop, self.track = 0, False, 0
+        obs, _ = env.reset(seed=self.seed, options=self.options)
+        self.ep = HierarchyEpisode(self.seed, self.spec.name, "query_limit", False, 0, len(self.spec.targets), 0)
         try:
-            self.planner.reset(u.render_camera(cam), obs)
+            self.agent.planner.reset(self.u.render_camera(self.cam), obs)
         except PlannerAnswerError as e:
-            ep.outcome, ep.planner_errors = "invalid_answer", list(e.errors)
-            return self._finish(ep, spec, obs, t0)
-        for k in range(cfg.max_queries):
-            try:
-                q = self.planner.next_query(u.render_camera(cam), obs)
-            except PlannerAnswerError as e:
-                ep.outcome, ep.planner_errors = "invalid_answer", list(e.errors)
-                break
-            if observer is not None:
-                observer.on_decision(self.planner, q)
-            if q is None:
-                ep.outcome = "planner_done"
-                break
-            if ep.steps >= cfg.max_steps:
-                ep.outcome = "step_limit"
-                break
-            if k > 0 and getattr(self.low, "tracks_parts", False):  # same episode: keep the parts' tracks
-                self.low.reset(seed=int(seed) * 1000 + k, keep_tracks=True)
-            else:
-                self.low.reset(seed=int(seed) * 1000 + k)  # a new skill: fresh history and queue
-            steps, done, unstable = 0, False, False
-            budget = min(timeouts[Skill(q.skill)], cfg.max_steps - ep.steps)
-            track = cfg.track_every if q.skill in (Skill.GRASP, Skill.INSERT) else 0
-            while steps < budget:
-                if self.low.done(obs, q):
-                    done = True
-                    break
-                action = self.low.act(obs, q)
-                if observer is not None:
-                    observer.on_step(env, obs, q, steps)
-                obs, _, _, _, info = env.step(action)
-                steps += 1
-                if track and steps % track == 0:
-                    self.planner.track(u.render_camera(cam, rgb=False), obs)
-                if info["sim_unstable"]:
-                    unstable = True
-                    break
-            ep.steps += steps
-            diag = self.low.skill_diagnostics(0) if hasattr(self.low, "skill_diagnostics") else None
-            last = self.planner.steps[-1].parsed or {}
-            rec = QueryRecord(k, Skill(q.skill).name.lower(), spec.parts[q.part].name,
-                              spec.contacts[q.contact].name if q.contact >= 0 else None, query_name(spec, q),
-                              bool(not unstable and skill_succeeded(spec, obs, q)), steps, done,
-                              str(last.get("reasoning", "")), diag)
-            ep.queries.append(rec)
-            if unstable:
-                ep.outcome = "sim_unstable"
-                break
-            if cfg.clear_view and q.skill != Skill.GRASP:
-                obs = clear_view(env, obs)
-            if observer is not None:
-                observer.on_skill_end(rec, env, obs)
-            tail = ep.queries[-cfg.max_failures:]
-            if len(tail) == cfg.max_failures and not any(r.success for r in tail):
-                ep.outcome = "no_progress"
-                break
-        return self._finish(ep, spec, obs, t0)
+            self.ep.outcome, self.ep.planner_errors, self.stop = "invalid_answer", list(e.errors), True
+        return obs
 
-    def _finish(self, ep: HierarchyEpisode, spec, obs: dict, t0: float) -> HierarchyEpisode:
-        from qdp.assembly.predicates import scene_state_from_obs, task_success
+    def next_query(self, obs: dict) -> Query | None:
+        from qdp.planner.loop import PlannerAnswerError
 
-        self.last_obs = obs  # the final observation, for a closing picture
-        ep.legs_assembled = legs_assembled(spec, obs)
-        ep.success = ep.outcome != "sim_unstable" and task_success(spec, scene_state_from_obs(obs))
+        if self.stop or self.k >= self.cfg.max_queries:
+            return None
+        planner = self.agent.planner
+        try:
+            q = planner.next_query(self.u.render_camera(self.cam), obs)
+        except PlannerAnswerError as e:
+            self.ep.outcome, self.ep.planner_errors = "invalid_answer", list(e.errors)
+            return None
+        if self.observer is not None:
+            self.observer.on_decision(planner, q)
+        if q is None:
+            self.ep.outcome = "planner_done"
+            return None
+        if self.ep.steps >= self.cfg.max_steps:
+            self.ep.outcome = "step_limit"
+            return None
+        if self.k > 0 and getattr(self.low, "tracks_parts", False):  # same episode: keep the parts' tracks
+            self.low.reset(seed=self.seed * 1000 + self.k, keep_tracks=True)
+        else:
+            self.low.reset(seed=self.seed * 1000 + self.k)  # a new skill: fresh history and queue
+        self.track = self.cfg.track_every if q.skill in (Skill.GRASP, Skill.INSERT) else 0
+        return q
+
+    def budget(self, q: Query) -> int:
+        return min(self.timeouts[Skill(q.skill)], self.cfg.max_steps - self.ep.steps)
+
+    def before_step(self, env, obs: dict, action, q: Query, k: int) -> None:
+        if self.observer is not None:
+            self.observer.on_step(env, obs, q, k)
+
+    def after_step(self, env, obs: dict, q: Query, k: int) -> None:
+        if self.track and k % self.track == 0:
+            self.agent.planner.track(self.u.render_camera(self.cam, rgb=False), obs)
+
+    def end_skill(self, out, env, obs: dict) -> tuple[dict, bool]:
+        from qdp.evaluation.perturbations import clear_view
+
+        spec, cfg = self.spec, self.cfg
+        self.ep.steps += out.steps
+        last = self.agent.planner.steps[-1].parsed or {}
+        rec = QueryRecord(self.k, out.skill, spec.parts[out.part].name,
+                          spec.contacts[out.contact].name if out.contact >= 0 else None,
+                          query_name(spec, Query(Skill.parse(out.skill), out.part, out.contact)),
+                          out.success, out.steps, out.policy_done, str(last.get("reasoning", "")), out.est_error_mm)
+        self.ep.queries.append(rec)
+        self.k += 1
+        if out.cause == "sim_unstable":
+            self.ep.outcome = "sim_unstable"
+            return obs, False
+        if cfg.clear_view and Skill.parse(out.skill) != Skill.GRASP:
+            obs = clear_view(env, obs)
+        if self.observer is not None:
+            self.observer.on_skill_end(rec, env, obs)
+        tail = self.ep.queries[-cfg.max_failures:]
+        if len(tail) == cfg.max_failures and not any(r.success for r in tail):
+            self.ep.outcome = "no_progress"
+            return obs, False
+        return obs, True
+
+    def finish(self, env, obs: dict, unstable: bool, success: bool) -> HierarchyEpisode:
+        ep = self.ep
+        self.last_obs = obs
+        ep.legs_assembled = legs_assembled(self.spec, obs)
+        ep.success = ep.outcome != "sim_unstable" and success
         if ep.outcome == "planner_done" and ep.success:
             ep.outcome = "success"
-        ep.wall_time_s = round(time.perf_counter() - t0, 2)
+        ep.wall_time_s = round(time.perf_counter() - self.t0, 2)
         return ep
 
 
@@ -254,9 +268,19 @@ DEFAULT_POSE_REFINE = "icp"
 (:mod:`qdp.policies.qdp.refine`) unless told ``pose_refine=None``."""
 
 
+def low_level_choice(kind: str, checkpoints: str | None = None, seed: int = 0, device: str = "cpu",
+                     pose_refine: str | None = DEFAULT_POSE_REFINE):
+    """The :class:`~qdp.evaluation.policies.PolicyChoice` of a low level (the refinement only for QDP)."""
+    from qdp.evaluation.policies import PolicyChoice
+
+    return PolicyChoice(kind, None if kind == "expert" else checkpoints, seed=seed, device=device,
+                        pose_refine=pose_refine if kind == "qdp" else None)
+
+
 def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int = 0, device: str = "cpu",
                     pose_refine: str | None = DEFAULT_POSE_REFINE):
-    """The low-level policy ``kind`` for the hierarchy.
+    """The low-level policy ``kind`` for the hierarchy (one environment), from the one policy
+    factory (:func:`qdp.evaluation.policies.policy_factory`).
 
     Args:
         kind: ``"qdp"`` (encoder + decoders: the full system), ``"qdp-a"`` (decoders on the
@@ -265,58 +289,10 @@ def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int =
             ``qdp train`` run folder or a shipped ``checkpoints/...`` folder); for BC and DP3 one
             with ``bc/`` or ``dp3/``.
     """
-    from pathlib import Path
+    from qdp.evaluation.policies import build_policy
 
-    if kind == "expert":
-        from qdp.expert.policy import ExpertPolicy
-
-        return ExpertPolicy(spec, seed=seed)
-    if kind not in ("qdp", "qdp-a", "bc", "dp3"):
-        raise ValueError(f"unknown low level {kind!r}; choose qdp, qdp-a, bc, dp3 or expert")
-    if checkpoints is None:
-        raise ValueError(f"low level {kind!r} needs a checkpoint folder (--checkpoints)")
-    root = resolve_checkpoints(checkpoints)
-    if not root.is_dir():
-        raise FileNotFoundError(f"checkpoint folder {root} does not exist; train with `qdp train` or use the "
-                                f"shipped checkpoints/ folder")
-    from qdp.perception import SyntheticCloud
-    from qdp.policies.registry import load_model
-
-    if kind in ("bc", "dp3"):
-        from qdp.policies.chunk_policy import ChunkPolicy
-
-        model = load_model(_need(root / kind), kind, device=device)
-        cs = SyntheticCloud(spec, n_points=model.cfg.n_points, table=model.cfg.table, seed=seed)
-        return ChunkPolicy(spec, model, cs, seed=seed)
-    from qdp.policies.qdp.runtime import QdpPolicy
-
-    decs = {s: load_model(_need(root / f"decoder_{s.name.lower()}"), "qdp-decoder", device=device) for s in Skill}
-    enc = None if kind == "qdp-a" else load_model(_need(root / "encoder"), "qdp-encoder", device=device)
-    from qdp.policies.qdp.refine import refine_config
-
-    refine = refine_config(pose_refine) if kind == "qdp" else None
-    return QdpPolicy(spec, decs, enc, seed=seed, device=device, refine=refine)
-
-
-def resolve_checkpoints(path) -> "Path":
-    """``path`` as given, or, when it is relative and absent, under the source checkout (so
-    ``checkpoints/...`` works from any working directory of an editable install)."""
-    from pathlib import Path
-
-    import qdp
-
-    p = Path(path)
-    if p.exists() or p.is_absolute():
-        return p
-    repo = Path(qdp.__file__).resolve().parents[2]
-    return repo / p if (repo / p).exists() else p
-
-
-def _need(path):
-    if not path.exists():
-        raise FileNotFoundError(f"{path} is missing: the checkpoint folder needs it (train it with `qdp train`)")
-    return path
+    return build_policy(low_level_choice(kind, checkpoints, seed, device, pose_refine), spec)
 
 
 __all__ = ["AgentConfig", "EpisodeObserver", "HierarchicalAgent", "HierarchyEpisode", "OUTCOMES", "QueryRecord",
-           "build_low_level", "legs_assembled", "query_name"]
+           "build_low_level", "legs_assembled", "low_level_choice", "query_name"]

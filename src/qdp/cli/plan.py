@@ -56,12 +56,8 @@ def _add_backend(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from qdp.planner.evaluation import (
-        VARIANTS,
-        EpisodeWorld,
-        run_planner_episode,
-        write_episode_report,
-    )
+    from qdp.planner.benchmark import VARIANTS, EpisodeWorld, run_planner_episode
+    from qdp.planner.report import write_episode_report
     from qdp.planner.loop import PlannerConfig, VlmPlanner
     from qdp.sim.env import AssemblyEnv
 
@@ -85,7 +81,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from qdp.planner.evaluation import SCENARIOS, VARIANTS, evaluate, plot_results
+    from qdp.planner.benchmark import SCENARIOS, VARIANTS, evaluate
+    from qdp.planner.report import plot_results
 
     variants = list(VARIANTS) if args.variants == "all" else [v.strip() for v in args.variants.split(",")]
     scenarios = [s.strip() for s in args.scenarios.split(",")]
