@@ -4,10 +4,10 @@
 episodes in worker processes (one environment each) and writes a results JSON with the share of
 episodes that assembled at least 1, 2, 3 and 4 legs, the outcomes, the per-skill success of the
 executed queries (a failed skill is usually re-planned, so a skill can be attempted several
-times per leg) and the episode lengths. Every finished episode is appended to
-``<out>.episodes/part-<k>.jsonl`` at once: an interrupted run loses at most the episodes in
-flight, and re-running the same command continues where it stopped; a folder of another
-configuration is refused.
+times per leg) and the episode lengths. Every finished episode is appended to the episode log
+``<out>.episodes/`` (:mod:`qdp.evaluation.episode_log`, the same as ``qdp eval``'s) at once: an
+interrupted run loses at most the episodes in flight, and re-running the same command continues
+where it stopped; a log of another configuration, simulator or model weights is refused.
 """
 
 from __future__ import annotations
@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from qdp.agent.hierarchy import OUTCOMES
-from qdp.evaluation.harness import read_episodes
+from qdp.evaluation.episode_log import EpisodeLog, append_record, log_folder, write_results
+from qdp.evaluation.runner import SKILL_NAMES
 
 
 @dataclass
@@ -67,6 +68,12 @@ class HierarchyEvalConfig:
 
         refine_config(self.pose_refine)
 
+    def policy_choice(self):
+        """The low level for :func:`qdp.evaluation.policies.policy_factory`."""
+        from qdp.agent.hierarchy import low_level_choice
+
+        return low_level_choice(self.low_level, self.checkpoints, seed=self.seed, pose_refine=self.pose_refine)
+
     def seeds(self) -> list[int]:
         return [self.seed + k for k in range(self.episodes)]
 
@@ -87,14 +94,15 @@ def _init_worker(cfg_d: dict) -> None:
 
     torch.set_num_threads(1)
     global _AGENT
-    from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent, build_low_level
+    from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent
+    from qdp.evaluation.policies import build_policy
     from qdp.planner.loop import PlannerConfig, VlmPlanner
     from qdp.sim.env import AssemblyEnv
 
     cfg = HierarchyEvalConfig(**cfg_d)
     env = AssemblyEnv(furniture=cfg.furniture, randomness=cfg.randomness, max_episode_steps=10**7)
     spec = env.furniture
-    low = build_low_level(cfg.low_level, spec, cfg.checkpoints, seed=cfg.seed, pose_refine=cfg.pose_refine)
+    low = build_policy(cfg.policy_choice(), spec)
     planner = VlmPlanner(spec, _client(cfg), config=PlannerConfig())
     _AGENT = (env, HierarchicalAgent(planner, low, AgentConfig(max_queries=cfg.max_queries, max_steps=cfg.max_steps,
                                                                    max_failures=cfg.max_failures)))
@@ -110,9 +118,8 @@ def summarize(cfg: HierarchyEvalConfig, episodes: list[dict]) -> dict:
     n = len(episodes)
     n_t = episodes[0]["n_targets"] if episodes else 0
     legs = [e["legs_assembled"] for e in episodes]
-    skills = ("stabilize", "grasp", "insert", "screw")
     per_skill = {}
-    for s in skills:
+    for s in SKILL_NAMES:
         a = sum(e["per_skill"][s]["attempts"] for e in episodes)
         k = sum(e["per_skill"][s]["successes"] for e in episodes)
         per_skill[s] = {"attempts": a, "successes": k, "success_rate": round(k / a, 4) if a else None}
@@ -134,33 +141,25 @@ def summarize(cfg: HierarchyEvalConfig, episodes: list[dict]) -> dict:
     }
 
 
+LOG_IGNORE = ("workers",)
+"""Configuration fields that do not make a log foreign (execution only)."""
+
+
 def evaluate_hierarchy(cfg: HierarchyEvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation and write its results JSON to ``out``."""
-    from qdp.evaluation.video import write_json_atomic
+    from qdp.evaluation.policies import model_folders
+    from qdp.evaluation.provenance import provenance
 
     out = Path(out)
-    folder = out.with_name(out.stem + ".episodes")
-    cfg_file = folder / "config.json"
-    mine = {k: v for k, v in asdict(cfg).items() if k != "workers"}
-    if cfg_file.is_file():
-        theirs = json.loads(cfg_file.read_text())
-        if theirs != json.loads(json.dumps(mine)):
-            raise ValueError(f"{folder} holds episodes of another configuration; use another --out or delete "
-                             f"that folder")
-    if cfg.low_level != "expert":  # fail here, not in every worker
-        from qdp.agent.hierarchy import build_low_level
-        from qdp.assembly.furniture import get_furniture
-
-        build_low_level(cfg.low_level, get_furniture(cfg.furniture), cfg.checkpoints)
-    folder.mkdir(parents=True, exist_ok=True)
-    cfg_file.write_text(json.dumps(mine, indent=1))
-    done = {e["seed"] for e in read_episodes(folder)}
+    prov = provenance(model_folders(cfg.policy_choice()))  # a missing model fails here, not in every worker
+    log = EpisodeLog.open(log_folder(out), "qdp-eval-hierarchy", asdict(cfg), prov, ignore=LOG_IGNORE)
+    done = {e["seed"] for e in log.records()}
     todo = [s for s in cfg.seeds() if s not in done]
     t0 = time.perf_counter()
     if todo:
         import multiprocessing as mp
 
-        part = folder / f"part-{len(list(folder.glob('part-*.jsonl'))):03d}.jsonl"
+        (part,) = log.new_parts(1)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -168,24 +167,28 @@ def evaluate_hierarchy(cfg: HierarchyEvalConfig, out: str | Path, progress: bool
             bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), desc=f"hierarchy {cfg.furniture}",
                        dynamic_ncols=True)
         w = max(1, min(cfg.workers, len(todo)))
-        with open(part, "a") as f, ProcessPoolExecutor(max_workers=w, mp_context=mp.get_context("forkserver"),
-                                                       initializer=_init_worker, initargs=(asdict(cfg),)) as ex:
+        with ProcessPoolExecutor(max_workers=w, mp_context=mp.get_context("forkserver"),
+                                 initializer=_init_worker, initargs=(asdict(cfg),)) as ex:
             from concurrent.futures import as_completed
 
             futs = [ex.submit(_run_one, s) for s in todo]
             for fu in as_completed(futs):
                 d = fu.result()
-                f.write(json.dumps(d) + "\n")
-                f.flush()
+                append_record(part, d)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(legs=d["legs_assembled"], outcome=d["outcome"])
         if bar is not None:
             bar.close()
-    episodes = [e for e in read_episodes(folder) if e["seed"] in set(cfg.seeds())]
-    res = summarize(cfg, episodes)
+    want = set(cfg.seeds())
+    episodes: dict = {}
+    for e in log.records():
+        if e["seed"] in want:
+            episodes.setdefault(e["seed"], e)
+    res = summarize(cfg, list(episodes.values()))
+    res["provenance"] = prov
     res["wall_time_s_this_run"] = round(time.perf_counter() - t0, 1)
-    write_json_atomic(out, res)
+    write_results(out, res)
     return res
 
 
@@ -201,21 +204,25 @@ def markdown_table(results: list[dict]) -> str:
     for r in results:
         if r.get("schema") != "qdp-eval-hierarchy":
             raise ValueError(f"not a qdp eval-hierarchy results file (schema {r.get('schema')!r})")
+    from qdp.evaluation.reports import sim_version_marks
+
+    marks, sim_note = sim_version_marks(results)
     n_t = max(len(r["legs_assembled_at_least"]) for r in results)
     head = ["low level (offline planner)", *[f"≥ {k} leg{'s' if k > 1 else ''}" for k in range(1, n_t + 1)],
-            "stabilize", "grasp", "insert", "screw", "median steps", "outcomes"]
+            *SKILL_NAMES, "median steps", "outcomes"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + [":---:"] * (len(head) - 1)) + "|"]
-    for r in results:
+    for r, mark in zip(results, marks):
         c = r["config"]
         legs = [f"{r['legs_assembled_at_least'].get(str(k), 0.0):.2f}" for k in range(1, n_t + 1)]
         sk = []
-        for s in ("stabilize", "grasp", "insert", "screw"):
+        for s in SKILL_NAMES:
             v = r["per_skill"][s]
             sk.append("—" if not v["attempts"] else f"{v['success_rate']:.2f} ({v['successes']}/{v['attempts']})")
         outc = ", ".join(f"{k} {v}" for k, v in r["outcomes"].items() if v)
         label = LOW_LEVEL_LABELS.get(c["low_level"], c["low_level"])
         if c["low_level"] == "qdp":  # older results were made before the refinement existed: without it
             label += ", refined estimates" if c.get("pose_refine") else ", encoder's estimates"
+        label += mark
         lines.append("| " + " | ".join([label, *legs, *sk,
                                         f"{r['steps_per_episode']['median']:.0f}", outc]) + " |")
     c0 = results[0]["config"]
@@ -223,7 +230,9 @@ def markdown_table(results: list[dict]) -> str:
     lines.append(f"{c0['furniture']}, randomness {c0['randomness']}, {results[0]['episodes']} episodes (seeds "
                  f"{c0['seed']}–{c0['seed'] + c0['episodes'] - 1}); skill columns: success per executed attempt "
                  f"(successes/attempts, by the simulator's predicates).")
+    if sim_note:
+        lines += ["", sim_note]
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["HierarchyEvalConfig", "evaluate_hierarchy", "markdown_table", "read_episodes", "summarize"]
+__all__ = ["HierarchyEvalConfig", "evaluate_hierarchy", "markdown_table", "summarize"]

@@ -17,7 +17,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      inference_steps=args.inference_steps, timestep_spacing=args.timestep_spacing,
                      hold_until_at_hole=False if args.release_anywhere else None,
                      pose_refine=None if args.pose_refine == "none" else args.pose_refine,
-                     jit=True if args.jit else None)
+                     jit=True if args.jit else None, row=None if args.row == "none" else args.row)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -78,6 +78,10 @@ def register(sub) -> None:
                    help="folder holding encoder/ when it is not --policy-dir (e.g. the w/o query ablation)")
     e.add_argument("--name", default=None, help="row name (default: policy[-breakdown])")
     e.add_argument("--label", default=None, help="row label in tables (e.g. 'QDP w/o rot-inv')")
+    e.add_argument("--row", default=None,
+                   help="the paper's Table 1 row this result fills (bc, dp3, qdp, qdp_wo_query, qdp_wo_rotinv, qdp_a, "
+                        "qdp_v_shape, qdp_v_order, qdp_v_tabletop; 'none': a row of its own); default: from the "
+                        "default --name, else none")
     e.add_argument("--furniture", default="one_leg", choices=["one_leg", "square_table"])
     e.add_argument("--randomness", default="med", choices=["low", "med", "high"])
     e.add_argument("--rollouts", type=int, default=50, help="roll-outs per repetition (paper: 50)")

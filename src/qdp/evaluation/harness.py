@@ -4,9 +4,11 @@ A row = one policy (the scripted expert, QDP, QDP-A, BC, DP3, or an ablation's p
 optionally under a breakdown, evaluated for ``repetitions`` x ``rollouts`` episodes (the paper:
 5 x 50) at a randomness level, in ``envs`` environments stepped in lockstep per worker process
 (inference batched across them). Repetition ``s`` uses the seeds ``seed + 1000 s + r``. Every
-finished episode is appended to ``<out>.episodes/part-<worker>.jsonl`` at once, so an interrupted
-evaluation resumes where it stopped; the results JSON (schema ``qdp-eval``) is rebuilt from the
-episodes and written atomically.
+finished episode is appended to the row's episode log (``<out>.episodes/``,
+:mod:`qdp.evaluation.episode_log`) at once, so an interrupted evaluation resumes where it stopped
+— and only into a log of the same configuration, simulator and model weights; the results JSON
+(schema ``qdp-eval``) is rebuilt from the episodes and written atomically, with the run's
+provenance (:mod:`qdp.evaluation.provenance`).
 
 Breakdowns (the paper's Table 1): ``shape`` — the task's leg replaced by the twisted variant (the
 cloud shows the twisted leg too); ``order`` — square_table with three legs already screwed in,
@@ -26,12 +28,19 @@ from pathlib import Path
 import numpy as np
 
 from qdp.assembly.skills import Skill
+from qdp.evaluation.episode_log import EpisodeLog, append_record, log_folder, write_results
+from qdp.evaluation.policies import POLICY_KINDS, PolicyChoice, model_folders, policy_factory
+from qdp.evaluation.runner import SKILL_NAMES, default_setup, run_lockstep
 
 SCHEMA, SCHEMA_VERSION = "qdp-eval", 1
-POLICIES = ("expert", "qdp", "qdp-a", "bc", "dp3")
+POLICIES = POLICY_KINDS
 BREAKDOWNS = (None, "shape", "order", "tabletop")
-SKILLS = [s.name.lower() for s in Skill]
+SKILLS = SKILL_NAMES
 LABELS = {"expert": "Expert (scripted)", "qdp": "QDP", "qdp-a": "QDP-A", "bc": "BC", "dp3": "DP3"}
+DEFAULT_ROWS = {"bc": "bc", "dp3": "dp3", "qdp": "qdp", "qdp-a": "qdp_a", "qdp-shape": "qdp_v_shape",
+                "qdp-order": "qdp_v_order", "qdp-tabletop": "qdp_v_tabletop"}
+"""The Table 1 row (:data:`qdp.evaluation.reports.ROWS`) a result fills when its name is the
+default one (policy[-breakdown]) and no ``row`` is given; any other name is a row of its own."""
 
 
 @dataclass
@@ -66,6 +75,10 @@ class EvalConfig:
     pose_refine: str | None = None
     """QDP: ``"icp"`` refines the encoder's estimates by fitting the parts' meshes to the cloud
     (:mod:`qdp.policies.qdp.refine`); None keeps the encoder's estimates."""
+    row: str | None = None
+    """The paper's Table 1 row this result fills (a key of :data:`qdp.evaluation.reports.ROWS`:
+    ``qdp``, ``qdp_wo_query``, ...; ``qdp report table`` finds rows by it). Default: from the
+    default name (:data:`DEFAULT_ROWS`), else none (a row of its own, after the paper's)."""
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -82,70 +95,34 @@ class EvalConfig:
         refine_config(self.pose_refine)
         if self.pose_refine and self.policy != "qdp":
             raise ValueError(f"pose_refine refines the encoder's estimates: only for policy qdp, not {self.policy}")
-        self.name = self.name or self.policy + (f"-{self.breakdown}" if self.breakdown else "")
+        default_name = self.policy + (f"-{self.breakdown}" if self.breakdown else "")
+        if self.row is None and self.name in (None, default_name):
+            self.row = DEFAULT_ROWS.get(default_name)
+        if self.row is not None:
+            from qdp.evaluation.reports import ROW_KEYS
+
+            if self.row not in ROW_KEYS:
+                raise ValueError(f"unknown table row {self.row!r}; choose one of {list(ROW_KEYS)} (or none)")
+        self.name = self.name or default_name
         self.label = self.label or LABELS[self.policy] + (f" v/ {self.breakdown}" if self.breakdown else "")
 
     def seeds(self) -> list[tuple[int, int]]:
         return [(s, self.seed + 1000 * s + r) for s in range(self.repetitions) for r in range(self.rollouts)]
 
+    def policy_choice(self) -> PolicyChoice:
+        """The row's policy for :func:`qdp.evaluation.policies.policy_factory`."""
+        return PolicyChoice(self.policy, None if self.policy == "expert" else self.policy_dir,
+                            encoder_dir=self.encoder_dir, checkpoint_step=self.checkpoint_step,
+                            encoder_step=self.encoder_step, pose_refine=self.pose_refine,
+                            action_steps=self.action_steps, inference_steps=self.inference_steps,
+                            timestep_spacing=self.timestep_spacing, hold_until_at_hole=self.hold_until_at_hole,
+                            jit=bool(self.jit), seed=self.seed)
+
 
 # ------------------------------------------------------------------ policies
-def _model_dir(cfg: EvalConfig, run: str, step: int | None = None) -> Path:
-    root = Path(cfg.encoder_dir if run == "encoder" and cfg.encoder_dir else cfg.policy_dir) / run
-    if not root.exists():
-        raise FileNotFoundError(f"{root} does not exist: train it first (qdp train ...) or fix --policy-dir")
-    step = cfg.checkpoint_step if step is None else step
-    if step is None:
-        return root
-    ck = root / "checkpoints" / f"step_{step:07d}"
-    if not ck.exists():
-        have = sorted(p.name for p in (root / "checkpoints").glob("step_*"))
-        raise FileNotFoundError(f"{ck} does not exist; checkpoints there: {have}")
-    return ck
-
-
 def make_policy_factory(cfg: EvalConfig, spec, shape_variant=None):
-    from qdp.expert.policy import ExpertPolicy
-
-    if cfg.policy == "expert":
-        return lambda n: ExpertPolicy(spec, seed=cfg.seed)
-    if cfg.policy in ("bc", "dp3"):
-        from qdp.perception import SyntheticCloud
-        from qdp.policies.chunk_policy import ChunkPolicy
-        from qdp.policies.registry import load_model
-
-        model = load_model(_model_dir(cfg, cfg.policy), cfg.policy)
-
-        def make(n):
-            cs = SyntheticCloud(spec, n_points=model.cfg.n_points, table=model.cfg.table, shape_variant=shape_variant,
-                                seed=cfg.seed)
-            return ChunkPolicy(spec, model, cs, seed=cfg.seed, n_envs=n)
-
-        return make
-    from qdp.perception import SyntheticCloud
-    from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig
-    from qdp.policies.registry import load_model
-
-    decs = {Skill.parse(s): load_model(_model_dir(cfg, f"decoder_{s}"), "qdp-decoder") for s in SKILLS}
-    enc_step = cfg.encoder_step if cfg.encoder_step is not None else cfg.checkpoint_step
-    enc = None if cfg.policy == "qdp-a" else load_model(_model_dir(cfg, "encoder", enc_step), "qdp-encoder")
-
-    from qdp.policies.qdp.refine import refine_config
-
-    refine = refine_config(cfg.pose_refine)
-
-    def make(n):
-        cs = None
-        if enc is not None:
-            cs = SyntheticCloud(spec, n_points=enc.cfg.n_points, table=enc.cfg.table, shape_variant=shape_variant,
-                                seed=cfg.seed)
-        terminal = TerminalConfig() if cfg.hold_until_at_hole is None else \
-            TerminalConfig(hold_until_at_hole=cfg.hold_until_at_hole)
-        return QdpPolicy(spec, decs, enc, cloud_source=cs, terminal=terminal, seed=cfg.seed, n_envs=n,
-                         action_steps=cfg.action_steps, inference_steps=cfg.inference_steps,
-                         timestep_spacing=cfg.timestep_spacing, refine=refine, jit=bool(cfg.jit))
-
-    return make
+    """``make(n)`` for the row's policy (:func:`qdp.evaluation.policies.policy_factory`)."""
+    return policy_factory(cfg.policy_choice(), spec, shape_variant)
 
 
 # ------------------------------------------------------------------ episodes
@@ -163,8 +140,6 @@ def _scene(cfg: EvalConfig):
 
 
 def _episode_setup(cfg: EvalConfig):
-    from qdp.evaluation.lockstep import default_setup
-
     if cfg.breakdown != "order":
         return default_setup
 
@@ -205,49 +180,32 @@ def _kicker(cfg: EvalConfig, base: str):
     return before_step
 
 
-def _plain(x):
-    """JSON for numpy scalars that slip into results (bools, ints, floats)."""
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(f"{type(x).__name__} is not JSON serializable")
-
-
 def _worker(args) -> int:
     cfg_d, seeds, part = args
     import torch
 
     torch.set_num_threads(1)
-    from qdp.evaluation.lockstep import run_lockstep
     from qdp.sim.env import AssemblyEnv
 
     cfg = EvalConfig(**cfg_d)
     furniture, spec, variants = _scene(cfg)
     rep_of = dict((sd, rep) for rep, sd in seeds)
-    part.parent.mkdir(parents=True, exist_ok=True)
-    with open(part, "a") as f:
-        def record(res):
-            d = res.as_dict()
-            d["repetition"] = rep_of[res.seed]
-            f.write(json.dumps(d, default=_plain) + "\n")
-            f.flush()
 
-        run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),
-                     make_policy_factory(cfg, spec, variants and "twisted"), [sd for _, sd in seeds],
-                     n_envs=cfg.envs, progress=False, on_episode=record, setup=_episode_setup(cfg),
-                     before_step=_kicker(cfg, spec.base))
+    def record(res):
+        append_record(part, {**res.as_dict(), "repetition": rep_of[res.seed]})
+
+    run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),
+                 make_policy_factory(cfg, spec, variants and "twisted"), [sd for _, sd in seeds],
+                 n_envs=cfg.envs, progress=False, on_episode=record, setup=_episode_setup(cfg),
+                 before_step=_kicker(cfg, spec.base))
     return len(seeds)
 
 
 def read_episodes(folder: Path) -> list[dict]:
-    """Episodes recorded so far (a torn last line from a kill is ignored)."""
-    out = []
-    for p in sorted(folder.glob("part-*.jsonl")):
-        for line in p.read_text().splitlines():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return out
+    """Episodes recorded so far in an episode log folder (a torn last line from a kill is ignored)."""
+    from qdp.common.files import read_jsonl
+
+    return [e for p in sorted(Path(folder).glob("part-*.jsonl")) for e in read_jsonl(p)]
 
 
 def summarize(cfg: EvalConfig, episodes: list[dict]) -> dict:
@@ -282,7 +240,7 @@ def summarize(cfg: EvalConfig, episodes: list[dict]) -> dict:
                 causes[o["skill"]][c] = causes[o["skill"]].get(c, 0) + 1
     lengths = [e["steps"] for e in episodes]
     return {
-        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "name": cfg.name, "label": cfg.label,
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "name": cfg.name, "label": cfg.label, "row": cfg.row,
         "policy": cfg.policy, "policy_dir": cfg.policy_dir, "furniture": cfg.furniture, "randomness": cfg.randomness,
         "breakdown": cfg.breakdown, "rollouts": cfg.rollouts, "repetitions": cfg.repetitions,
         "training_step": cfg.checkpoint_step if cfg.checkpoint_step is not None else cfg.extra.get("training_step"),
@@ -304,7 +262,6 @@ def record_videos(cfg: EvalConfig, n: int, out_dir: str | Path, camera: str = "f
                   size: tuple[int, int] = (240, 320)) -> list[Path]:
     """Videos of the first ``n`` roll-outs of repetition 0, captioned with the current query."""
     from qdp.evaluation.demo import caption
-    from qdp.evaluation.lockstep import run_lockstep
     from qdp.evaluation.video import VideoWriter
     from qdp.sim.env import AssemblyEnv
 
@@ -350,7 +307,6 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
     ``on_step(slot, env, seed, query, obs, action)`` hook (see :func:`run_lockstep`), and return
     the episodes as dicts; nothing is written. For diagnostics that need the privileged state of
     the steps (``benchmarks/inhand_offset.py``, ``benchmarks/grasp_failures.py``)."""
-    from qdp.evaluation.lockstep import run_lockstep
     from qdp.sim.env import AssemblyEnv
 
     furniture, spec, variants = _scene(cfg)
@@ -361,33 +317,25 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
     return [r.as_dict() for r in results]
 
 
+LOG_IGNORE = ("envs", "workers", "name", "label", "row")
+"""Configuration fields that do not make a log foreign: execution (envs, workers) and presentation
+(a row's name and label only present it: renaming a row resumes its episodes)."""
+
+
 def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation of one row and write its results JSON to ``out``."""
-    from qdp.evaluation.video import write_json_atomic
+    from qdp.evaluation.provenance import provenance
 
     out = Path(out)
-    folder = out.with_name(out.stem + ".episodes")
-    cfg_file = folder / "config.json"
-    mine = {k: v for k, v in asdict(cfg).items() if k not in ("envs", "workers")}
-    if cfg_file.is_file():
-        # the row's name and label only present it: renaming a row resumes its episodes
-        theirs = {k: v for k, v in json.loads(cfg_file.read_text()).items() if k not in ("name", "label")}
-        # a field added since (left at its default, None) does not make an older folder foreign
-        mine_cmp = {k: v for k, v in json.loads(json.dumps(mine)).items()
-                    if not (v is None and k not in theirs) and k not in ("name", "label")}
-        if theirs != mine_cmp:
-            raise ValueError(f"{folder} holds episodes of another evaluation configuration; "
-                             f"use another --out or delete that folder")
-    folder.mkdir(parents=True, exist_ok=True)
-    cfg_file.write_text(json.dumps(mine, indent=1))
-    done = {(e["repetition"], e["seed"]) for e in read_episodes(folder)}
+    prov = provenance(model_folders(cfg.policy_choice()))  # also: a missing model fails here, not in a worker
+    log = EpisodeLog.open(log_folder(out), "qdp-eval", asdict(cfg), prov, ignore=LOG_IGNORE)
+    done = {(e["repetition"], e["seed"]) for e in log.records()}
     todo = [x for x in cfg.seeds() if x not in done]
     t0 = time.perf_counter()
     if todo:
         w = max(1, min(cfg.workers, len(todo)))
-        n0 = len(list(folder.glob("part-*.jsonl")))
         chunks = [todo[k::w] for k in range(w)]
-        jobs = [(asdict(cfg), c, folder / f"part-{n0 + k:03d}.jsonl") for k, c in enumerate(chunks)]
+        jobs = [(asdict(cfg), c, part) for c, part in zip(chunks, log.new_parts(w))]
         bar = None
         if progress:
             from tqdm import tqdm
@@ -400,15 +348,20 @@ def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
             while not all(f.done() for f in futs):
                 time.sleep(1.0)
                 if bar is not None:
-                    bar.n = len(read_episodes(folder))
+                    bar.n = len(log.records())
                     bar.refresh()
             for f in futs:
                 f.result()  # re-raise a worker's error
         if bar is not None:
-            bar.n = len(read_episodes(folder))
+            bar.n = len(log.records())
             bar.close()
-    episodes = [e for e in read_episodes(folder) if (e["repetition"], e["seed"]) in set(cfg.seeds())]
-    res = summarize(cfg, episodes)
+    want = set(cfg.seeds())
+    episodes: dict = {}
+    for e in log.records():
+        if (e["repetition"], e["seed"]) in want:
+            episodes.setdefault((e["repetition"], e["seed"]), e)
+    res = summarize(cfg, list(episodes.values()))
+    res["provenance"] = prov
     res["wall_time_s_this_run"] = round(time.perf_counter() - t0, 1)
-    write_json_atomic(out, res)
+    write_results(out, res)
     return res

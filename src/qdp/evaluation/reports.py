@@ -2,7 +2,8 @@
 
 Input is the results JSON ``qdp eval`` writes per evaluated row (schema ``"qdp-eval"``, version 1)::
 
-    {"schema": "qdp-eval", "schema_version": 1, "name": "qdp", "label": "QDP", "policy": "qdp",
+    {"schema": "qdp-eval", "schema_version": 1, "name": "qdp", "label": "QDP", "row": "qdp" | null,
+     "policy": "qdp",
      "furniture": "one_leg", "randomness": "med", "breakdown": null | "shape" | "order" | "tabletop",
      "rollouts": 50, "repetitions": 5, "training_step": 3000 | null,
      "skills": ["stabilize", "grasp", "insert", "screw"],
@@ -12,7 +13,12 @@ Input is the results JSON ``qdp eval`` writes per evaluated row (schema ``"qdp-e
      "failure_causes": {skill: {"pose_estimation": 3, "manipulation": 5, ...}},
      "episode_length": {"median": .., "mean": ..},
      "episodes": [{"seed", "repetition", "success", "steps",
-                   "outcomes": [{"skill", "success", "steps", "cause"}]}]}
+                   "outcomes": [{"skill", "success", "steps", "cause"}]}],
+     "provenance": {"sim_version", "git_commit", "models": {name: {"path", "sha256"}}}}
+
+``row`` is the Table 1 row the result fills (a key of :data:`ROWS`, or null for a row of its
+own); results written before it existed are matched on their name and label (:func:`row_key`).
+Rows whose ``provenance.sim_version`` differs from the others' are marked in the table.
 
 Rates are fractions in ``[0, 1]``; per-skill rates are chained (success given that the previous
 skill succeeded); a skill never attempted (e.g. *stabilize* in the order breakdown, where the
@@ -52,6 +58,7 @@ ROWS: tuple[tuple[str, str, int], ...] = (
     ("qdp_v_order", "QDP v/ order", 2),
     ("qdp_v_tabletop", "QDP v/ tabletop", 2),
 )
+ROW_KEYS = tuple(key for key, _, _ in ROWS)
 _ROW_INDEX = {key: i for i, (key, _, _) in enumerate(ROWS)}
 _ROW_LABEL = {key: label for key, label, _ in ROWS}
 _ROW_BLOCK = {key: block for key, _, block in ROWS}
@@ -169,6 +176,8 @@ def validate_result(data: dict, source: str = "<result>") -> None:
     eps = data.get("episodes")
     if eps is not None and not isinstance(eps, list):
         problems.append("'episodes' must be a list")
+    if "row" in data and data["row"] is not None and data["row"] not in ROW_KEYS:
+        problems.append(f"'row' is {data['row']!r}, not one of the table's rows {list(ROW_KEYS)} (or null)")
     if problems:
         raise ResultsError(f"{source}: not a usable qdp-eval results file: " + "; ".join(problems)
                            + ". Rerun `qdp eval` to rewrite it (do not edit results by hand).")
@@ -259,10 +268,14 @@ _ALIASES = {
 def row_key(row: dict) -> str | None:
     """The paper row a result belongs to (``"qdp"``, ``"qdp_wo_query"``, ...), or ``None``.
 
-    Matched on the label, then the name (case, spaces and punctuation ignored: ``"QDP w/o
-    rot-inv"``, ``"qdp_wo_rotinv"``), then on policy + breakdown (``policy "qdp"``, ``breakdown
-    "shape"`` is *QDP v/ shape*). A row of another policy (e.g. the scripted expert) is ``None``.
+    The key the result carries (``"row"``, written by ``qdp eval``) decides. Only results written
+    before that key existed are matched the old way: on the label, then the name (case, spaces
+    and punctuation ignored: ``"QDP w/o rot-inv"``, ``"qdp_wo_rotinv"``), then on policy +
+    breakdown (``policy "qdp"``, ``breakdown "shape"`` is *QDP v/ shape*). A row of another
+    policy (e.g. the scripted expert) is ``None``.
     """
+    if "row" in row:
+        return row["row"]
     for field in ("label", "name"):
         v = row.get(field)
         if isinstance(v, str) and _norm(v) in _ALIASES:
@@ -355,6 +368,30 @@ def _protocol(rows: list[dict]) -> str:
                else " (rows outside the paper's: nothing in bold)."))
 
 
+def sim_version_of(row: dict) -> str | None:
+    """The simulator version a result was made with (None: written before versions were recorded)."""
+    prov = row.get("provenance")
+    return prov.get("sim_version") if isinstance(prov, dict) else None
+
+
+def sim_version_marks(rows: list[dict]) -> tuple[list[str], str | None]:
+    """``(mark per row, footnote)``: when the rows were made with different simulator versions,
+    each row not made with the reference version (the running simulator's, when some row has it,
+    else the most common) gets ``†`` and the footnote says which version made which; else no marks."""
+    import qdp
+
+    vers = [sim_version_of(r) for r in rows]
+    if len(set(vers)) <= 1:
+        return [""] * len(rows), None
+    ref = qdp.SIM_VERSION if qdp.SIM_VERSION in vers else max(set(vers), key=lambda v: (vers.count(v), str(v)))
+    marks = ["" if v == ref else "†" for v in vers]
+    other = sorted({str(v) if v is not None else "unrecorded (made before versions were recorded)"
+                    for v in vers if v != ref})
+    note = (f"†: made with another simulator version ({'; '.join(other)}) than the other rows ({ref}); "
+            f"its numbers are not comparable with theirs — rerun it with this qdp.")
+    return marks, note
+
+
 def paper_table(rows: list[dict], paper: bool = True, command: str | None = None) -> str:
     """The paper's Table 1 as Markdown, from validated results rows (:func:`load_results`).
 
@@ -377,13 +414,16 @@ def paper_table(rows: list[dict], paper: bool = True, command: str | None = None
     rows = _order(rows)
     skills = _skills_of(rows)
     task_col = f"{furn[0]} task"
+    marks, sim_note = sim_version_marks(rows)
     entries = []
-    for r in rows:
+    for r, mark in zip(rows, marks):
         k = row_key(r)
-        label = _ROW_LABEL[k] if k else r["label"]
+        label = (_ROW_LABEL[k] if k else r["label"]) + mark
         entries.append((label, _ROW_BLOCK[k] if k else None, {s: r["per_skill"].get(s) for s in skills},
                         r["task_success"]))
     out = [_table(entries, skills, task_col), "", _protocol(rows)]
+    if sim_note:
+        out += ["", sim_note]
     if command:
         out += ["", f"Made by `{command}`."]
     prows = [row_key(r) for r in rows if row_key(r) in PAPER_TABLE1]

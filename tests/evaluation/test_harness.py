@@ -33,6 +33,13 @@ def test_expert_rows_have_the_schema_and_chained_rates(expert_eval):
     for e in res["episodes"]:
         assert [o["skill"] for o in e["outcomes"]] == res["skills"]
         assert all(o["cause"] is None for o in e["outcomes"] if o["success"])
+    # provenance: the simulator and the (here: no) models; the log's header says the same
+    import qdp
+
+    assert res["provenance"]["sim_version"] == qdp.SIM_VERSION and res["provenance"]["models"] == {}
+    head = json.loads((out.with_name("expert.episodes") / "header.json").read_text())
+    assert head["kind"] == "qdp-eval" and head["provenance"]["sim_version"] == qdp.SIM_VERSION
+    assert res["row"] is None  # the expert is no row of the paper's table
 
 
 def test_interrupted_evaluation_resumes_without_rerunning_recorded_episodes(expert_eval, tmp_path):
@@ -40,7 +47,7 @@ def test_interrupted_evaluation_resumes_without_rerunning_recorded_episodes(expe
     out = tmp_path / "expert.json"
     folder = tmp_path / "expert.episodes"
     folder.mkdir()
-    (folder / "config.json").write_text((src.with_name("expert.episodes") / "config.json").read_text())
+    (folder / "header.json").write_text((src.with_name("expert.episodes") / "header.json").read_text())
     lines = (src.with_name("expert.episodes") / "part-000.jsonl").read_text().splitlines()
     # killed after three episodes, in the middle of writing the fourth
     (folder / "part-000.jsonl").write_text("\n".join(lines[:3]) + "\n" + lines[3][:40])
@@ -52,7 +59,7 @@ def test_interrupted_evaluation_resumes_without_rerunning_recorded_episodes(expe
 
 def test_another_configuration_in_the_same_folder_is_refused(expert_eval):
     out, _ = expert_eval
-    with pytest.raises(ValueError, match="another evaluation configuration"):
+    with pytest.raises(ValueError, match="another evaluation: configuration randomness = 'low' there, 'med' now"):
         evaluate(_cfg(randomness="med"), out, progress=False)
 
 
@@ -118,3 +125,59 @@ def test_run_rollouts_feeds_every_step_to_the_hook_and_writes_nothing(tmp_path, 
     assert len(eps) == 1 and eps[0]["seed"] == 20_000
     assert len(seen) == eps[0]["steps"] and {s for _, s in seen} == {0, 1, 2, 3}
     assert [p.name for p in tmp_path.iterdir() if p.name != "MUJOCO_LOG.TXT"] == []  # MuJoCo logs its warnings there
+
+
+def _shipped_copy(tmp_path):
+    """The shipped QDP folder with its model folders linked, but decoder_screw copied (editable)."""
+    import shutil
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[2] / "checkpoints" / "qdp_cpu_square_table"
+    dst = tmp_path / "ck"
+    dst.mkdir()
+    for p in src.iterdir():
+        if p.name == "decoder_screw":
+            shutil.copytree(p, dst / p.name)
+        elif p.is_dir():
+            (dst / p.name).symlink_to(p)
+    return dst
+
+
+def test_resuming_with_other_models_or_simulator_is_refused(tmp_path, monkeypatch):
+    """The log keeps the models' checksums and the simulator version: a re-run into the same --out
+    with retrained weights or a newer simulator is refused before anything runs."""
+    from dataclasses import asdict
+
+    import qdp
+    from qdp.evaluation.episode_log import EpisodeLog, log_folder
+    from qdp.evaluation.harness import LOG_IGNORE
+    from qdp.evaluation.policies import model_folders
+    from qdp.evaluation.provenance import provenance
+
+    ck = _shipped_copy(tmp_path)
+    cfg = EvalConfig(policy="qdp", policy_dir=str(ck), furniture="one_leg", rollouts=1, repetitions=1, envs=1,
+                     workers=1)
+    out = tmp_path / "qdp.json"
+    prov = provenance(model_folders(cfg.policy_choice()))
+    assert set(prov["models"]) == {"encoder", "decoder_stabilize", "decoder_grasp", "decoder_insert", "decoder_screw"}
+    EpisodeLog.open(log_folder(out), "qdp-eval", asdict(cfg), prov, ignore=LOG_IGNORE)  # as evaluate() starts
+    monkeypatch.setattr(qdp, "SIM_VERSION", "qdp-mujoco-999")
+    with pytest.raises(ValueError, match="simulator version '.*' there, 'qdp-mujoco-999' now"):
+        evaluate(cfg, out, progress=False)
+    monkeypatch.undo()
+    meta = ck / "decoder_screw" / "meta.json"
+    meta.write_text(meta.read_text() + " ")  # "retrained": other bytes at the same path
+    with pytest.raises(ValueError, match="model decoder_screw: sha256 .* there, .* now") as e:
+        evaluate(cfg, out, progress=False)
+    assert "another --out" in str(e.value)
+    assert not list(log_folder(out).glob("part-*"))  # nothing ran
+
+
+def test_results_carry_the_table_row_key():
+    assert EvalConfig(policy="qdp", policy_dir="x").row == "qdp"
+    assert EvalConfig(policy="qdp", policy_dir="x", breakdown="shape").row == "qdp_v_shape"
+    assert EvalConfig(policy="qdp-a", policy_dir="x").row == "qdp_a"
+    assert EvalConfig(policy="qdp", policy_dir="x", name="qdp-g8k").row is None  # a row of its own
+    assert EvalConfig(policy="qdp", policy_dir="x", name="qdp-quat", row="qdp_wo_rotinv").row == "qdp_wo_rotinv"
+    with pytest.raises(ValueError, match="unknown table row"):
+        EvalConfig(policy="qdp", policy_dir="x", row="qdp_v_gravity")

@@ -368,3 +368,27 @@ def test_cli_table_curves_sankey(results_dir: Path, tmp_path: Path, capsys):
     assert (tmp_path / "s.png").exists() and (tmp_path / "s.html").exists()
     with pytest.raises(ResultsError, match="learning-curves file"):
         _cli(["report", "table", str(cj)])
+
+
+def test_a_carried_row_key_decides_over_the_label():
+    assert reports.row_key({"label": "QDP w/o rot-inv", "row": None}) is None
+    assert reports.row_key({"label": "my run", "name": "x", "row": "qdp_wo_query"}) == "qdp_wo_query"
+    bad = fabricate_result("QDP", "qdp", ROWS[3][2])
+    bad["row"] = "qdp_v_gravity"
+    with pytest.raises(ResultsError, match="'row' is 'qdp_v_gravity'"):
+        reports.validate_result(bad, "x.json")
+
+
+def test_rows_of_another_simulator_version_are_marked(tmp_path: Path):
+    import qdp
+
+    a = fabricate_result("QDP", "qdp", ROWS[3][2])
+    b = fabricate_result("BC", "bc", ROWS[1][2], policy="bc")
+    a["provenance"] = {"sim_version": qdp.SIM_VERSION}
+    b["provenance"] = {"sim_version": "qdp-mujoco-0"}
+    text = paper_table([a, b], paper=False)
+    labels = [ln.split("|")[1].strip() for ln in _lines(text)[1:] if ln.startswith("|")]
+    assert "BC†" in labels and "QDP" in labels
+    assert f"†: made with another simulator version (qdp-mujoco-0) than the other rows ({qdp.SIM_VERSION})" in text
+    b["provenance"] = a["provenance"]
+    assert "†" not in paper_table([a, b], paper=False)

@@ -5,13 +5,14 @@ from pathlib import Path
 
 import pytest
 
+import qdp
 from qdp.agent import AgentConfig, HierarchicalAgent, build_low_level
 from qdp.agent.demo import DEFAULT_CHECKPOINTS
 from qdp.assembly.furniture import get_furniture
 from qdp.planner.loop import PlannerConfig, VlmPlanner
 from qdp.planner.vlm import OfflineReasoner
 
-SHIPPED = Path(__file__).resolve().parents[1] / DEFAULT_CHECKPOINTS
+SHIPPED = Path(__file__).resolve().parents[2] / DEFAULT_CHECKPOINTS
 
 
 def _agent(spec, low, **cfg):
@@ -124,8 +125,9 @@ def test_hierarchy_evaluation_resumes_and_refuses_another_config(tmp_path):
     res2 = evaluate_hierarchy(cfg, out, progress=False)  # re-runs only the torn episode
     assert res2["episodes"] == 2 and len(list(folder.glob("part-*.jsonl"))) == 2
     assert json.loads(out.read_text())["episodes"] == 2
-    with pytest.raises(ValueError, match="another configuration"):
+    with pytest.raises(ValueError, match="another evaluation: configuration seed = 5 there, 6 now"):
         evaluate_hierarchy(HierarchyEvalConfig(**{**cfg.__dict__, "seed": 6}), out, progress=False)
+    assert res2["provenance"]["sim_version"] == qdp.SIM_VERSION and res2["provenance"]["models"] == {}
     from qdp.agent.evaluate import markdown_table
 
     md = markdown_table([res2])
