@@ -23,6 +23,8 @@ import sys
 import time
 from pathlib import Path
 
+from qdp.evaluation.runner import SKILL_NAMES
+
 QDP = ".venv/bin/qdp" if Path(".venv/bin/qdp").exists() else "qdp"
 
 
@@ -80,7 +82,7 @@ def main() -> int:
     common = ["--store", a.store, "--preset", a.preset, "--quiet"]
     if not trained(main_dir / "encoder"):
         sh([QDP, "train", "encoder", "--out", str(main_dir), *common], log)
-    for s in ("stabilize", "grasp", "insert", "screw"):
+    for s in SKILL_NAMES:
         if not trained(main_dir / f"decoder_{s}"):
             sh([QDP, "train", "decoder", "--skill", s, "--out", str(main_dir), *common], log)
     for b in ("bc", "dp3"):
@@ -91,7 +93,7 @@ def main() -> int:
     if "qdp-quat" in rows:
         if not trained(quat_dir / "encoder"):
             sh([QDP, "train", "encoder", "--rotation", "quat", "--out", str(quat_dir), *common], log)
-        for s in ("stabilize", "grasp", "insert", "screw"):
+        for s in SKILL_NAMES:
             if not trained(quat_dir / f"decoder_{s}"):
                 sh([QDP, "train", "decoder", "--skill", s, "--rotation", "quat", "--out", str(quat_dir), *common], log)
 
@@ -129,7 +131,7 @@ def main() -> int:
 
         # checkpoints every decoder has (insert and screw train longer than stabilize and grasp)
         dec_steps = sorted(set.intersection(*(set(steps_of(main_dir / f"decoder_{s}"))
-                                              for s in ("stabilize", "grasp", "insert", "screw"))))
+                                              for s in SKILL_NAMES)))
         enc_steps = steps_of(main_dir / "encoder")
         dec_total, enc_total = max(dec_steps), max(enc_steps)
         for name, pol in (("QDP", "qdp"), ("QDP-A", "qdp-a"), ("DP3", "dp3"), ("BC", "bc")):

@@ -161,6 +161,14 @@ def test_resuming_with_other_models_or_simulator_is_refused(tmp_path, monkeypatc
     prov = provenance(model_folders(cfg.policy_choice()))
     assert set(prov["models"]) == {"encoder", "decoder_stabilize", "decoder_grasp", "decoder_insert", "decoder_screw"}
     EpisodeLog.open(log_folder(out), "qdp-eval", asdict(cfg), prov, ignore=LOG_IGNORE)  # as evaluate() starts
+    # the same bytes in another folder resume (the checksums decide, not the paths)
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(ck, moved, symlinks=True)
+    cfg2 = EvalConfig(**{**asdict(cfg), "policy_dir": str(moved)})
+    EpisodeLog.open(log_folder(out), "qdp-eval", asdict(cfg2), provenance(model_folders(cfg2.policy_choice())),
+                    ignore=LOG_IGNORE)
     monkeypatch.setattr(qdp, "SIM_VERSION", "qdp-mujoco-999")
     with pytest.raises(ValueError, match="simulator version '.*' there, 'qdp-mujoco-999' now"):
         evaluate(cfg, out, progress=False)

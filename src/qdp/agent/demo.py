@@ -154,8 +154,10 @@ def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("on
         progress: ``progress(str)`` for a line per finished episode.
     Returns the summary (also in ``<out>/summary.json``).
     """
-    from qdp.agent.hierarchy import build_low_level
+    from qdp.agent.hierarchy import build_low_level, low_level_choice
     from qdp.assembly.furniture import get_furniture
+    from qdp.evaluation.policies import model_folders
+    from qdp.evaluation.provenance import provenance
     from qdp.planner.loop import PlannerConfig, VlmPlanner
     from qdp.planner.vlm import OfflineReasoner
     from qdp.sim.env import AssemblyEnv
@@ -166,7 +168,9 @@ def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("on
     t0 = time.perf_counter()
     summary = {"low_level": low_level, "checkpoints": checkpoints if low_level != "expert" else None,
                "pose_refine": pose_refine if low_level == "qdp" else None,
-               "randomness": randomness, "robot": robot, "seed": seed, "tasks": {}}
+               "randomness": randomness, "robot": robot, "seed": seed, "tasks": {},
+               "provenance": provenance(model_folders(low_level_choice(low_level, checkpoints, seed=seed,
+                                                                       pose_refine=pose_refine)))}
     for task in tasks:
         spec = get_furniture(task)
         low = build_low_level(low_level, spec, checkpoints, seed=seed, pose_refine=pose_refine)

@@ -141,8 +141,9 @@ def summarize(cfg: HierarchyEvalConfig, episodes: list[dict]) -> dict:
     }
 
 
-LOG_IGNORE = ("workers",)
-"""Configuration fields that do not make a log foreign (execution only)."""
+LOG_IGNORE = ("workers", "checkpoints")
+"""Configuration fields that do not make a log foreign: execution (workers) and the model
+folder's path (the models' checksums in the provenance decide, wherever the folder lies)."""
 
 
 def evaluate_hierarchy(cfg: HierarchyEvalConfig, out: str | Path, progress: bool = True) -> dict:

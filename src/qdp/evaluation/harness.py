@@ -317,9 +317,10 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
     return [r.as_dict() for r in results]
 
 
-LOG_IGNORE = ("envs", "workers", "name", "label", "row")
-"""Configuration fields that do not make a log foreign: execution (envs, workers) and presentation
-(a row's name and label only present it: renaming a row resumes its episodes)."""
+LOG_IGNORE = ("envs", "workers", "name", "label", "row", "policy_dir", "encoder_dir")
+"""Configuration fields that do not make a log foreign: execution (envs, workers), presentation
+(a row's name and label only present it: renaming a row resumes its episodes) and the model
+folders' paths (the models' checksums in the provenance decide, wherever the folders lie)."""
 
 
 def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:

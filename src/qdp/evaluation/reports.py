@@ -37,10 +37,12 @@ import re
 from collections.abc import Iterable
 from pathlib import Path
 
+from qdp.assembly.skills import Skill
+
 SCHEMA = "qdp-eval"
 CURVES_SCHEMA = "qdp-curves"
 SCHEMA_VERSION = 1
-SKILL_ORDER = ("stabilize", "grasp", "insert", "screw")
+SKILL_ORDER = tuple(s.name.lower() for s in Skill)
 """Column order of the paper's Table 1; skills of other tasks are appended in input order."""
 
 DASH = "—"

@@ -206,6 +206,7 @@ class QueryList:
 class _Slot:
     env: object
     episode: object = None
+    index: int = -1
     query: Query | None = None
     budget: int = 0
     steps: int = 0

@@ -251,8 +251,11 @@ def evaluate(make_client, variants: list[str], scenarios: list[str], episodes: i
             if progress:
                 progress(f"{scen} seed {seed + k}: " + ", ".join(f"{v}={records[v][scen][-1].outcome}" for v in variants))
     env.close()
+    from qdp.evaluation.provenance import provenance
+
     out = {
         "benchmark": "high-level planner evaluation (paper Sec. V, Fig. 6)",
+        "provenance": provenance(),  # the skills are the scripted expert's: no models
         "backend": client_name, "furniture": "square_table", "randomness": "med", "camera": camera,
         "episodes_per_scenario": episodes, "first_seed": seed, "skill_retries": retries,
         "scenarios": scenarios, "variants": {v: VARIANTS[v] for v in variants},

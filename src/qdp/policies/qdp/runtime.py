@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from qdp.assembly.furniture import FurnitureSpec, get_furniture
+from qdp.assembly.predicates import SkillTolerances
 from qdp.assembly.skills import SKILL_TIMEOUTS, Query, Skill
 from qdp.policies.qdp.decoder import SkillDecoder
 from qdp.policies.qdp.encoder import QueryCentricEncoder
@@ -51,8 +52,8 @@ class TerminalConfig:
     ``hold_steps_refined`` steps of the decoder asking to let go.
     """
 
-    stabilize_pos: float = 0.010
-    stabilize_yaw: float = np.deg2rad(5.0)
+    stabilize_pos: float = SkillTolerances.stabilize_pos  # the predicate's tolerance, defined once
+    stabilize_yaw: float = SkillTolerances.stabilize_yaw
     stabilize_clearance: float = 0.18
     grasp_width: tuple[float, float] = (0.010, 0.070)
     grasp_lift: float = 0.13
