@@ -123,3 +123,61 @@ def test_a_log_without_header_is_refused(tmp_path):
     (old / "part-000.jsonl").write_text('{"seed": 0}\n')
     with pytest.raises(L.LogMismatch, match="no header.json.*cannot be checked"):
         fake_eval(tmp_path)
+
+
+# ---------------------------------------------------------------- the real commands, killed at each write
+def _cli(argv, env_extra=None):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root / "src")}
+    env.pop(L.KILL_ENV, None)
+    env.update(env_extra or {})
+    # a session of its own: the kill hook SIGKILLs the command's whole process group
+    return subprocess.run([sys.executable, "-m", "qdp.cli.main", *argv, "--quiet"], cwd=root, env=env,
+                          capture_output=True, text=True, start_new_session=True, timeout=600).returncode
+
+
+EVAL = ["eval", "--policy", "expert", "--furniture", "one_leg", "--randomness", "low", "--rollouts", "2",
+        "--repetitions", "1", "--envs", "1", "--workers", "1", "--seed", "700"]
+HIER = ["eval-hierarchy", "--furniture", "one_leg", "--low-level", "expert", "--episodes", "2", "--max-queries", "2",
+        "--workers", "1", "--seed", "700"]
+RUN_DEPENDENT = {"wall_time_s", "wall_time_s_this_run", "wall_time_s_per_episode"}
+
+
+def _strip(x):
+    if isinstance(x, dict):
+        return {k: _strip(v) for k, v in x.items() if k not in RUN_DEPENDENT}
+    if isinstance(x, list):
+        return [_strip(v) for v in x]
+    return x
+
+
+def _state(out):
+    """(the results JSON, the episode records sorted by seed), run-dependent fields dropped."""
+    recs = sorted(L.EpisodeLog(L.log_folder(out), {}).records(), key=lambda e: e["seed"])
+    return _strip(json.loads(out.read_text())), _strip(recs)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ref")
+    assert _cli(EVAL + ["--out", str(d / "e.json")]) == 0
+    assert _cli(HIER + ["--out", str(d / "h.json")]) == 0
+    return {"eval": _state(d / "e.json"), "hier": _state(d / "h.json")}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cmd, at", [("eval", "header:1:torn"), ("eval", "episode:1"), ("eval", "episode:2:torn"),
+                                     ("eval", "results:1:torn"), ("hier", "episode:1:torn"), ("hier", "results:1")])
+def test_a_command_killed_at_a_write_resumes_to_the_uninterrupted_result(tmp_path, uninterrupted, cmd, at):
+    """``qdp eval`` / ``qdp eval-hierarchy`` as a user runs them, the process (or its worker) ended
+    at one write of the log, then re-run with the same command."""
+    out = tmp_path / "r.json"
+    argv = (EVAL if cmd == "eval" else HIER) + ["--out", str(out)]
+    assert _cli(argv, {L.KILL_ENV: at}) != 0
+    assert not out.exists()
+    assert _cli(argv) == 0
+    assert _state(out) == uninterrupted[cmd]

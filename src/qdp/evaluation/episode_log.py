@@ -31,9 +31,43 @@ from qdp.evaluation.provenance import differences
 HEADER = "header.json"
 LOG_SCHEMA, LOG_VERSION = "qdp-episode-log", 1
 
-_before_write: Callable[[str, Path, bytes], None] | None = None
-"""Test hook: called before every write of the log (``kind`` ``header`` or ``episode``, the path,
-the bytes). The crash tests set it to end the process at a chosen write."""
+KILL_ENV = "QDP_TEST_KILL_AT_WRITE"
+"""Crash tests only: ``<kind>:<n>[:torn]`` kills the process group (SIGKILL: the command, its
+worker processes and their forkserver, as a kill of the command does) at a process's n-th write
+of that kind (``header``, ``episode``, ``results``), after writing half of it with ``torn``.
+Read once per process, so the worker processes of ``qdp eval`` obey it too. Set it only for a
+command started in a session of its own."""
+
+
+def _kill_hook(spec: str | None):
+    if not spec:
+        return None
+    kind, n, *torn = spec.split(":")
+    seen = [0]
+
+    def hook(k: str, path: Path, data: bytes) -> None:
+        if k != kind:
+            return
+        seen[0] += 1
+        if seen[0] != int(n):
+            return
+        if torn and k == "episode":
+            with open(path, "ab") as f:
+                f.write(data[: len(data) // 2])
+        elif torn:  # an atomic write killed before its rename: a partial temporary file
+            path.parent.mkdir(parents=True, exist_ok=True)
+            (path.parent / f"{path.name}{_files.TMP_MARK}{os.getpid()}").write_bytes(data[: len(data) // 2])
+        import signal
+
+        os.killpg(os.getpgid(0), signal.SIGKILL)
+
+    return hook
+
+
+_before_write: Callable[[str, Path, bytes], None] | None = _kill_hook(os.environ.get(KILL_ENV))
+"""Test hook: called before every write of the log (``kind`` ``header``, ``episode`` or
+``results``, the path, the bytes). The crash tests set it (or :data:`KILL_ENV`) to end the
+process at a chosen write."""
 
 
 class LogMismatch(ValueError):
