@@ -21,10 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent, QueryRecord, build_low_level, legs_assembled, query_name
-from qdp.assembly.furniture import get_furniture
+from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent, QueryRecord, query_name
 from qdp.common.files import write_json_atomic
 from qdp.common.video import VideoWriter
+from qdp.agent.hierarchy import build_low_level, legs_assembled, low_level_choice
+from qdp.assembly.furniture import get_furniture
+from qdp.evaluation.policies import model_folders
+from qdp.evaluation.provenance import provenance
 from qdp.planner.loop import PlannerConfig, VlmPlanner
 from qdp.planner.marks import draw_marks
 from qdp.planner.rules import RuleBasedPlanner
@@ -155,13 +158,16 @@ def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("on
         progress: ``progress(str)`` for a line per finished episode.
     Returns the summary (also in ``<out>/summary.json``).
     """
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     make_client = make_client or RuleBasedPlanner
     t0 = time.perf_counter()
     summary = {"low_level": low_level, "checkpoints": checkpoints if low_level != "expert" else None,
                "pose_refine": pose_refine if low_level == "qdp" else None,
-               "randomness": randomness, "robot": robot, "seed": seed, "tasks": {}}
+               "randomness": randomness, "robot": robot, "seed": seed, "tasks": {},
+               "provenance": provenance(model_folders(low_level_choice(low_level, checkpoints, seed=seed,
+                                                                       pose_refine=pose_refine)))}
     for task in tasks:
         spec = get_furniture(task)
         low = build_low_level(low_level, spec, checkpoints, seed=seed, pose_refine=pose_refine)

@@ -22,15 +22,16 @@ import numpy as np
 import torch
 
 from qdp.assembly.furniture import FurnitureSpec, get_furniture
-from qdp.assembly.skills import Query, Skill
-from qdp.assembly.transforms import quat_to_mat
-from qdp.models.diffusion import check_spacing
-from qdp.perception.synthetic import SyntheticCloud
+from qdp.assembly.predicates import SkillTolerances
+from qdp.assembly.skills import SKILL_TIMEOUTS, Query, Skill
 from qdp.policies.qdp.decoder import SkillDecoder
 from qdp.policies.qdp.encoder import QueryCentricEncoder
-from qdp.policies.qdp.refine import GeometricRefiner, RefineConfig
 from qdp.policies.qdp.states import (clip_gripper_width, condition_vector, ee_state, folded_heading, queried_targets,
                                     swing_axis)
+from qdp.assembly.transforms import quat_to_mat
+from qdp.models.diffusion import check_spacing
+from qdp.perception import SyntheticCloud
+from qdp.policies.qdp.refine import GeometricRefiner, RefineConfig
 from qdp.policies.registry import load_model
 
 
@@ -56,8 +57,8 @@ class TerminalConfig:
     ``hold_steps_refined`` steps of the decoder asking to let go.
     """
 
-    stabilize_pos: float = 0.010
-    stabilize_yaw: float = np.deg2rad(5.0)
+    stabilize_pos: float = SkillTolerances.stabilize_pos  # the predicate's tolerance, defined once
+    stabilize_yaw: float = SkillTolerances.stabilize_yaw
     stabilize_clearance: float = 0.18
     grasp_width: tuple[float, float] = (0.010, 0.070)
     grasp_lift: float = 0.13
@@ -76,8 +77,7 @@ class TerminalConfig:
     the thread has caught, otherwise often let go of the leg above the tabletop or beside the
     hole, and a fallen leg is lost to the whole task. Held, the leg goes up with the hand when
     the decoder backs off, and the decoder tries again from there."""
-    timeouts: dict = field(default_factory=lambda: {Skill.STABILIZE: 300, Skill.GRASP: 150, Skill.INSERT: 150,
-                                                    Skill.SCREW: 450})
+    timeouts: dict = field(default_factory=lambda: dict(SKILL_TIMEOUTS))
 
 
 class _Slot:
@@ -432,6 +432,7 @@ class QdpPolicy:
             return bool(self._at_hole(est) and width >= t.open_width and ee[2] - P[2] >= t.insert_clearance)
         d = P - C
         return bool(d[2] <= t.screw_height and width >= t.open_width and ee[2] - P[2] >= t.screw_clearance)
+
 
 
 def load_qdp(furniture: FurnitureSpec | str, decoder_dirs: dict, encoder_dir: str | Path | None = None, **kw) -> QdpPolicy:
