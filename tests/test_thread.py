@@ -60,7 +60,10 @@ def test_aligned_leg_engages_and_descends_one_pitch_per_turn(sim):
         sim.control_step()
     assert sim.threads.engaged[HOLE] == LEG
     y0 = _rel(sim)[1, 3]
-    turns = _turn(sim, -0.02, turns=1.0)
+    # A torque just above the no-load friction (0.0027 N m with the leg's weight), so the
+    # leg, whose thread no longer hides behind a 1e-3 kg m2 armature, turns slowly enough to
+    # stop within a tenth of a turn of the first.
+    turns = _turn(sim, -0.004, turns=1.0)
     descent = y0 - _rel(sim)[1, 3]
     assert turns == pytest.approx(-1.0, abs=0.1)
     assert descent / abs(turns) == pytest.approx(sim.spec.thread.pitch, rel=0.10)

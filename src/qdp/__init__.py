@@ -6,5 +6,5 @@ import os as _os
 _os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
-SIM_VERSION = "qdp-mujoco-1"
+SIM_VERSION = "qdp-mujoco-2"
 """Version of the simulated scene and its state layout; stored with every dataset."""

@@ -136,6 +136,7 @@ class AssemblySim:
         self.target_mat = np.eye(3)
         self.grip_closed = False
         self.unstable = False
+        self.released: list[tuple[int, int]] = []
 
     # ------------------------------------------------------------------ reset
     def reset(self, part_poses: np.ndarray, assembled: dict[int, int] | None = None,
@@ -160,7 +161,9 @@ class AssemblySim:
         self.target_mat = d.site_xmat[self.tcp_site].reshape(3, 3).copy()
         self.grip_closed = False
         self._apply_gripper()
+        self._clear_warnings()
         self.unstable = False
+        self.released = []
 
     def seat(self, part: int, contact: int) -> None:
         """Put ``part`` seated and engaged in ``contact`` (for pre-assembled starts)."""
@@ -218,7 +221,11 @@ class AssemblySim:
         self.data.ctrl[self.finger_act] = w
 
     def control_step(self) -> list[tuple[int, int]]:
-        """Advance one control period. Returns new thread engagements.
+        """Advance one control period. Returns new thread engagements (disengagements of
+        legs turned out are in :attr:`released`).
+
+        While a thread is engaged the physics runs one step at a time, the thread's flank
+        friction set from each step's solved load (:meth:`Threads.after_step`).
 
         Raises :class:`SimulationUnstable` if the physics diverges.
         """
@@ -227,11 +234,19 @@ class AssemblySim:
         self._apply_gripper()
         self.osc.set_target(self.target_pos, self.target_mat)
         new = []
+        self.released = []
+        threads = self.threads
         warnings_before = self._warnings()
         for _ in range(cfg.substeps // cfg.osc_every):
             d.ctrl[self.arm_act] = self.osc.torque()
-            mujoco.mj_step(m, d, cfg.osc_every)
-            new += self.threads.update(d)
+            if threads.n_engaged:
+                for _ in range(cfg.osc_every):
+                    mujoco.mj_step(m, d)
+                    threads.after_step(d)
+            else:
+                mujoco.mj_step(m, d, cfg.osc_every)
+            self.released += threads.release_turned_out(d)
+            new += threads.update(d)
         self._check_stable(warnings_before)
         self._sync_observables()
         return new
@@ -256,10 +271,18 @@ class AssemblySim:
 
     def _check_stable(self, warnings_before: int) -> None:
         # MuJoCo checks positions, velocities and accelerations every step and resets the data
-        # when they are non-finite or huge; its warning counters say that it happened.
-        if self._warnings() > warnings_before:
+        # when they are non-finite or huge; its warning counters say that it happened. The
+        # counters are cleared whenever a state is loaded (reset, set_state), so a later
+        # divergence is always counted; a non-finite state is checked for as well.
+        d = self.data
+        if self._warnings() > warnings_before or not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
             self.unstable = True
             raise SimulationUnstable("physics diverged (non-finite or huge positions, velocities or accelerations)")
+
+    def _clear_warnings(self) -> None:
+        for w in self._BAD:
+            self.data.warning[w].number = 0
+            self.data.warning[w].lastinfo = 0
 
     # ---------------------------------------------------------------- reading
     def part_poses(self) -> np.ndarray:
@@ -341,16 +364,17 @@ class AssemblySim:
     def get_state(self) -> np.ndarray:
         """Flat ``float64`` vector of the full simulator state: MuJoCo's integration state
         (time, qpos, qvel, act, warm start, ctrl, applied forces, equality activations), the
-        thread engagement table and the controller's target (pos 3, rot 9, grip 1)."""
+        thread engagement table, the threads' friction / disarm table and the controller's
+        target (pos 3, rot 9, grip 1)."""
         n = mujoco.mj_stateSize(self.model, self._STATE_SPEC)
         s = np.empty(n)
         mujoco.mj_getState(self.model, self.data, s, self._STATE_SPEC)
         ctrl = np.concatenate([self.target_pos, self.target_mat.ravel(), [float(self.grip_closed)]])
-        return np.concatenate([s, self.threads.as_array(), ctrl])
+        return np.concatenate([s, self.threads.as_array(), self.threads.extra_array(self.data), ctrl])
 
     @property
     def state_size(self) -> int:
-        return mujoco.mj_stateSize(self.model, self._STATE_SPEC) + len(self.threads.holes) * 8 + 13
+        return mujoco.mj_stateSize(self.model, self._STATE_SPEC) + len(self.threads.holes) * (8 + Threads.EXTRA) + 13
 
     def set_state(self, state: np.ndarray) -> None:
         """Restore a vector from :meth:`get_state` (same model); raises on a wrong size."""
@@ -363,10 +387,14 @@ class AssemblySim:
         n = mujoco.mj_stateSize(self.model, self._STATE_SPEC)
         mujoco.mj_setState(self.model, self.data, state[:n], self._STATE_SPEC)
         c = len(self.threads.holes) * 8
+        e = len(self.threads.holes) * Threads.EXTRA
         self.threads.load_array(self.data, state[n:n + c])
-        t = state[n + c:]
+        self.threads.load_extra(self.data, state[n + c:n + c + e])
+        t = state[n + c + e:]
         self.target_pos, self.target_mat = t[:3].copy(), t[3:12].reshape(3, 3).copy()
         self.grip_closed = bool(t[12] > 0.5)
+        self._clear_warnings()
         mujoco.mj_forward(self.model, self.data)
         self._sync_observables()
         self.unstable = False
+        self.released = []

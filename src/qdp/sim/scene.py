@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind
+from qdp.sim.thread import THREAD_FRICTION
 from qdp.sim.robots import FOOT_BIT, PART_BIT, PEG_BIT, ROBOT_BIT, WORLD_BIT, RobotSpec
 
 TAG_ORIGIN_X = 0.3015
@@ -85,6 +86,15 @@ def _lookat_quat(pos, target) -> np.ndarray:
     return mat_to_quat(np.stack([right, up, back], axis=1))
 
 
+# Contacts between parts (a leg on or in the tabletop, leg on leg): stiff enough that a peg
+# pressed with 100 N onto the tabletop's face or the thread-entry floor sinks well under a
+# millimetre (MuJoCo's default, timeconst 0.02 s and impedance 0.9-0.95, let a leg sink 7 mm
+# at 30 N and tunnel through the floor at 80 N). A time constant of twice the physics step is
+# the stiffest MuJoCo integrates stably. Pads (priority 2) and the world (priority 1) keep
+# their own parameters in contacts with parts.
+PART_CONTACT = 'solref="0.004 1" solimp="0.995 0.999 0.0005"'
+
+
 def _tabletop_xml(spec: FurnitureSpec, i: int, mesh_name: str) -> str:
     part = spec.parts[i]
     th = spec.thread
@@ -92,7 +102,7 @@ def _tabletop_xml(spec: FurnitureSpec, i: int, mesh_name: str) -> str:
     col_base = (
         f'<geom name="{part.name}_col" type="box" size="{_fmt(part.half_extents)}" '
         f'contype="{PART_BIT}" conaffinity="{ROBOT_BIT | PART_BIT | WORLD_BIT}" group="3" '
-        f'mass="{part.mass}" friction="{part.friction} 0.005 0.0001"/>'
+        f'mass="{part.mass}" friction="{part.friction} 0.005 0.0001" {PART_CONTACT}/>'
     )
     # Peg-only slab around four square holes: split x and z at the hole edges.
     hole_x = sorted({float(c.pose[0, 3]) for c in spec.contacts if c.part == part.name})
@@ -108,7 +118,8 @@ def _tabletop_xml(spec: FurnitureSpec, i: int, mesh_name: str) -> str:
 
     xs, zs = cuts(hole_x, hx), cuts(hole_z, hz)
     slab = []
-    peg_only = f'contype="0" conaffinity="{PEG_BIT}" group="3" mass="0" friction="{part.friction} 0.005 0.0001"'
+    peg_only = (f'contype="0" conaffinity="{PEG_BIT}" group="3" mass="0" friction="{part.friction} 0.005 0.0001" '
+                f'{PART_CONTACT}')
     for ix, (x0, x1) in enumerate(xs):
         if ix % 2 == 0:  # a full-length strip between hole columns
             slab.append((0.5 * (x0 + x1), 0.0, 0.5 * (x1 - x0), hz))
@@ -143,16 +154,20 @@ def _tabletop_xml(spec: FurnitureSpec, i: int, mesh_name: str) -> str:
             f'rgba="1 0 0 1" group="4"/>'
         )
         s_max = th.engage_height + 0.004
-        th_max = s_max * 2 * np.pi / th.pitch
+        # A light nut (lighter than the leg it carries) and no armature: the helical motion's
+        # inertia is the leg's own, so a torque on the leg turns the leg, not the tabletop.
+        # The hinge is held by a lock (stick) or given a friction loss (slip), rewritten every
+        # physics step from the flank load by qdp.sim.thread. The slide's limits bound the
+        # thread: seated at 0, the top stop above the point where a leg turned out disengages.
         nuts.append(
             f"""
         <body name="{c.name}_nut" pos="{x:.6g} {y_seat:.6g} {z:.6g}">
-          <inertial pos="0 0 0" mass="0.01" diaginertia="2e-6 2e-6 2e-6"/>
-          <joint name="{c.name}_turn" type="hinge" axis="0 1 0" range="0 {th_max:.6g}"
-                 armature="1e-3" damping="0.002" frictionloss="0.015" solimpfriction="0.99 0.999 0.0001"
-                 solreflimit="0.004 1"/>
+          <inertial pos="0 0 0" mass="0.005" diaginertia="1e-6 1e-6 1e-6"/>
+          <joint name="{c.name}_turn" type="hinge" axis="0 1 0" limited="false"
+                 damping="{THREAD_FRICTION.damping:.6g}" frictionloss="0"
+                 solreffriction="0.004 1" solimpfriction="0.99 0.999 0.0001"/>
           <joint name="{c.name}_slide" type="slide" axis="0 1 0" range="0 {s_max:.6g}"
-                 armature="0.02" damping="0.5" solreflimit="0.004 1"/>
+                 damping="0.05" solreflimit="0.004 1" solimplimit="0.99 0.999 0.0001"/>
         </body>"""
         )
     return (
@@ -183,7 +198,7 @@ def _leg_xml(spec: FurnitureSpec, i: int, mesh_name: str, variant: str = "nomina
     hw = part.half_extents[0]
     aff = ROBOT_BIT | PART_BIT | PEG_BIT | WORLD_BIT
     col_attr = (f'contype="{PART_BIT}" conaffinity="{aff}" group="3" '
-                f'friction="{part.friction} 0.005 0.0001"')
+                f'friction="{part.friction} 0.005 0.0001" {PART_CONTACT}')
     if variant == "twisted":
         from qdp.sim.shapes import TWIST_ANGLE
 
@@ -207,7 +222,7 @@ def _leg_xml(spec: FurnitureSpec, i: int, mesh_name: str, variant: str = "nomina
       {col}
       <geom name="{part.name}_peg" type="cylinder" pos="0 {-end + peg_half:.6g} 0" quat="0.7071068 -0.7071068 0 0"
             size="{th.peg_radius} {peg_half:.6g}" contype="{PEG_BIT}" conaffinity="{PEG_BIT}"
-            group="3" mass="{part.mass * 0.15:.6g}" friction="{part.friction} 0.005 0.0001"/>
+            group="3" mass="{part.mass * 0.15:.6g}" friction="{part.friction} 0.005 0.0001" {PART_CONTACT}/>
       <geom name="{part.name}_foot" type="box" pos="0 {-end + 0.0005:.6g} 0" size="{foot:.6g} 0.0005 {foot:.6g}"
             contype="{FOOT_BIT}" conaffinity="{WORLD_BIT}" group="3" mass="0" friction="{part.friction} 0.005 0.0001"/>
       <site name="{part.name}_grasp" pos="0 0 0" size="0.004" rgba="0 1 0 1" group="4"/>
@@ -262,6 +277,12 @@ def build_scene_xml(
         equalities.append(
             f'<joint name="{c.name}_thread" joint1="{c.name}_turn" joint2="{c.name}_slide" '
             f'polycoef="0 {1.0 / k:.8g} 0 0 0" solref="0.004 1" solimp="0.99 0.999 0.0001"/>'
+        )
+    for c in spec.contacts:
+        # stick: hinge held at an angle (polycoef[0], rewritten by qdp.sim.thread)
+        equalities.append(
+            f'<joint name="{c.name}_lock" joint1="{c.name}_turn" polycoef="0 0 0 0 0" '
+            f'solref="0.004 1" solimp="0.99 0.999 0.0001"/>'
         )
     for p in spec.parts:
         if p.name not in spec.attachable:

@@ -1,21 +1,54 @@
-"""The screw thread: when a leg's peg enters a hole aligned, it engages and can only move
-helically relative to the tabletop until it seats.
+"""The screw thread: when a leg's peg comes down on a hole's thread entry coaxial with it, the
+thread catches; from then on the leg can only move helically relative to the tabletop, and
+only a torque about its axis moves it: the thread is self-locking under axial load, as a real
+10 mm-pitch thread in wood or plastic is.
 
-Mechanism (built by :mod:`qdp.sim.scene`): per hole a hidden nut body, child of the tabletop,
-whose hinge and slide joints along the hole axis are coupled at the pitch by a tendon
-equality; per (leg, hole) pair an inactive weld from nut to leg. Engagement:
+Mechanism (built by :mod:`qdp.sim.scene`): per hole a hidden, light *nut* body, child of the
+tabletop, whose hinge and slide joints along the hole axis are coupled at the pitch by a joint
+equality (``hinge = slide / k``, ``k = pitch / 2 pi``); per (leg, hole) pair an inactive weld
+from nut to leg; per hole a lock (below). MuJoCo solves all of it in one constraint problem;
+nothing is integrated here.
 
-1. the peg end rests on the hole's thread-entry floor, inside the aperture, the peg axis
-   within ``ThreadSpec.max_tilt`` of the hole axis, the hole free;
-2. the nut is placed on its helix so that its slide equals the leg's current height above
-   seated, rounded up to the thread phase that seats the (square) leg aligned with the
-   tabletop's edges: at most a quarter pitch, so the leg seats up to 2.5 mm high, inside
-   FurnitureBench's 5 mm tolerance;
-3. the weld is written with the *current* nut-to-leg pose (nothing is pulled closed) and
-   switched on, and the peg's own contacts are switched off.
+Friction (:class:`ThreadFriction`): Coulomb friction on the thread flanks, stick and slip.
+The coupling's constraint force *is* the flank load: it carries the axial force between leg
+and tabletop (``axial = |lambda| / k``), and the friction limit is
+``c0 + mu r_m |axial|``, so the torque needed to turn a leg grows with the axial load like a
+real thread's (``T = F r_m (mu +- tan(lead))`` to first order). With ``mu r_m > k`` (friction
+angle above the lead angle: 16.7 > 10.6 degrees) an axial force alone can never reach the
+limit: the thread is self-locking.
 
-The engagement table is part of the simulator state (:meth:`ThreadState.as_array`) so that a
-saved state restores an engaged leg exactly.
+*Stick* is a position-level joint equality per hole (``<name>_lock``: hinge = the angle where
+it stuck), solved by MuJoCo with the rest; it does not creep. MuJoCo's own friction loss, a
+velocity-level soft constraint, creeps under load in proportion to load / inertia, which for
+a 23 g leg with the 1e-3 kg m2 armature that once hid it was 5 mm in 2 s at 10 N. *Slip*: when
+the lock's solved torque exceeds the limit computed from the same solve, the lock is switched
+off and the hinge gets a friction loss equal to the limit (the kinetic friction, updated every
+physics step from that step's flank load); when the solver finds the friction loss no longer
+saturated (the thread would stand still), the lock is switched on again where the hinge is.
+:meth:`Threads.after_step` does this after every physics step while a leg is engaged. Free
+holes keep their nut locked at the thread entry. The lock states, lock angles and friction
+losses are part of the saved state, so a restored state steps on exactly as the original.
+
+Engagement (:meth:`Threads.update`, every ``osc_every`` physics steps):
+
+1. the peg end rests on the hole's thread-entry floor (within ``ENGAGE_BAND`` of its top), its
+   axis within ``ENGAGE_MAX_TILT`` (3 degrees) of the hole axis and within ``capture_radius``
+   of it, the hole free and not disarmed for this leg (below);
+2. the nut is placed on its helix at the thread phase nearest below the leg's height that
+   seats the (square) leg aligned with the tabletop's edges (at most a quarter pitch lower);
+3. the weld is written *coaxial*: the leg's axis on the hole axis, its height on the nut's
+   (the leg's yaw is kept, to a symmetry turn), so the weld pulls the leg into line over a few
+   physics steps as a real thread's first turn does, and it seats exactly. The peg's own
+   contacts are switched off while engaged.
+
+Disengagement: turned back out past the thread's start (the nut's slide above
+``engage_height + DISENGAGE_ABOVE``), the weld is switched off, the peg's contacts on, and the
+(leg, hole) pair is *disarmed*: it cannot catch again until the leg is lifted clear of the
+entry (``REARM_LIFT``) or turned in the screwing direction by ``REARM_TURN`` — as a real thread
+clicks over its start when turned further out, and catches again when turned in.
+
+The engagement table (:meth:`Threads.as_array`, 8 numbers a hole) and the friction / disarm
+table (:meth:`Threads.extra_array`, 5 a hole) are part of the simulator state.
 """
 
 from __future__ import annotations
@@ -29,6 +62,46 @@ from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.transforms import mat_to_quat, pose_inv
 
 
+@dataclass(frozen=True)
+class ThreadFriction:
+    """Friction of the thread flanks (Coulomb) and the engagement tolerances.
+
+    Attributes:
+        mu: flank friction coefficient (wood or plastic on wood: 0.25-0.5); with the flank
+            angle folded in.
+        mean_radius: thread mean radius, m (the peg radius less half a thread depth).
+        base: torque (N m) needed to turn an engaged leg under no axial load (the fit's
+            preload); well below the ~0.01 N m that turns the 151 g tabletop on the table.
+        damping: viscous thread friction, N m s / rad.
+        drag: a drag torque ``drag * omega**2`` (N m s2 / rad2, applied as damping that grows
+            with the speed): negligible at screwing speeds (6e-4 N m at 2.5 rad/s), it keeps
+            a light leg driven by a large torque below ~70 rad/s, beyond which a 2 ms step
+            cannot follow the weld (0.1 N m on a free 23 g leg would spin it past 700 rad/s).
+        max_tilt: largest angle (rad) between peg and hole axes at which the thread catches.
+        engage_band: ``(below, above)`` m: the peg end must be this close to the entry floor's
+            top for the thread to catch (it rests on the floor).
+        disengage_above: m, the nut's slide above the thread entry at which a leg turned back
+            out disengages.
+        rearm_lift: m above the entry floor the peg end must rise before a disengaged leg can
+            catch again in the same hole ...
+        rearm_turn: ... or rad it must be turned in the screwing direction.
+    """
+
+    mu: float = 0.3
+    mean_radius: float = 0.0085
+    base: float = 0.002
+    damping: float = 2e-4
+    drag: float = 2e-5
+    max_tilt: float = float(np.deg2rad(3.0))
+    engage_band: tuple[float, float] = (0.001, 0.0005)
+    disengage_above: float = 0.001
+    rearm_lift: float = 0.003
+    rearm_turn: float = float(np.deg2rad(30.0))
+
+
+THREAD_FRICTION = ThreadFriction()
+
+
 @dataclass
 class ThreadIds:
     """Simulator ids of one hole's thread."""
@@ -39,13 +112,17 @@ class ThreadIds:
     turn_dof: int
     slide_dof: int
     welds: dict[int, int]  # part id -> equality id
+    coupling: int  # equality id of the hinge-slide coupling
+    lock: int  # equality id of the hinge lock (stick)
 
 
 class Threads:
-    """Engagement logic of every hole of one furniture in one MuJoCo model."""
+    """Engagement logic and flank friction of every hole of one furniture in one MuJoCo model."""
 
-    def __init__(self, model: mujoco.MjModel, spec: FurnitureSpec, part_bodies: np.ndarray):
+    def __init__(self, model: mujoco.MjModel, spec: FurnitureSpec, part_bodies: np.ndarray,
+                 friction: ThreadFriction = THREAD_FRICTION):
         self.model, self.spec = model, spec
+        self.friction = friction
         self.part_bodies = part_bodies
         self.base = spec.part_id(spec.base)
         self.legs = [spec.part_id(n) for n in spec.attachable]
@@ -60,8 +137,23 @@ class Threads:
                     model.body(f"{c.name}_nut").id,
                     int(turn.qposadr[0]), int(slide.qposadr[0]),
                     int(turn.dofadr[0]), int(slide.dofadr[0]), welds,
+                    model.equality(f"{c.name}_thread").id,
+                    model.equality(f"{c.name}_lock").id,
                 )
             )
+        # The couplings are the first equalities and always active, so their constraint rows
+        # are the first rows of every step's constraint problem (MuJoCo orders rows by type,
+        # equalities first, then by id): coupling j's force is efc_force[j].
+        # The locks follow as equalities C..2C-1: the rows of the active ones come next.
+        C = len(self.holes)
+        ids = [h.coupling for h in self.holes] + [h.lock for h in self.holes]
+        if ids != list(range(2 * C)):
+            raise RuntimeError(f"thread couplings and locks must be equalities 0..{2 * C - 1}, got {ids}")
+        self.locks = np.array([h.lock for h in self.holes])
+        self.turn_dofs = np.array([h.turn_dof for h in self.holes])
+        self.slide_qpos = np.array([h.slide_qpos for h in self.holes])
+        # friction loss per unit coupling force (torque units): mu r_m / k
+        self.load_gain = friction.mu * friction.mean_radius / self.k
         self.peg_end_sites = np.array([model.site(f"{spec.parts[i].name}_peg_end").id for i in self.legs])
         self.hole_sites = np.array([model.site(c.name).id for c in spec.contacts])
         # Geoms switched off while engaged: the peg and its foot.
@@ -75,8 +167,14 @@ class Threads:
         self.seat_y = np.array([c.pose[1, 3] for c in spec.contacts])
         self.hole_xz = np.array([[c.pose[0, 3], c.pose[2, 3]] for c in spec.contacts])
         self.capture_radius = th.hole_radius - th.peg_radius + 5e-4
-        self.engaged = -np.ones(len(spec.contacts), dtype=np.int64)
-        self.relpose = np.zeros((len(spec.contacts), 7))
+        self.s_off = th.engage_height + friction.disengage_above
+        C = len(spec.contacts)
+        self.engaged = -np.ones(C, dtype=np.int64)
+        self.relpose = np.zeros((C, 7))
+        self.disarmed = -np.ones(C, dtype=np.int64)  # leg that may not catch again (yet), or -1
+        self.disarm_yaw = np.zeros(C)  # its yaw (rad, about the hole axis) when it came out
+        self.n_engaged = 0
+        self.load = np.zeros(C)  # axial flank load (N) of the last physics step
 
     # ------------------------------------------------------------------ state
     def clear(self, data: mujoco.MjData) -> None:
@@ -84,13 +182,20 @@ class Threads:
         for j, h in enumerate(self.holes):
             for eq in h.welds.values():
                 data.eq_active[eq] = 0
-            s = self.spec.thread.engage_height
-            data.qpos[h.slide_qpos] = s
-            data.qpos[h.turn_qpos] = s / self.k
-            data.qvel[h.slide_dof] = data.qvel[h.turn_dof] = 0.0
+            self._park(data, j)
         self.engaged[:] = -1
         self.relpose[:] = 0
+        self.disarmed[:] = -1
+        self.disarm_yaw[:] = 0.0
         self._apply_collisions()
+
+    def _park(self, data: mujoco.MjData, j: int) -> None:
+        h = self.holes[j]
+        s = self.spec.thread.engage_height
+        data.qpos[h.slide_qpos] = s
+        data.qpos[h.turn_qpos] = s / self.k
+        data.qvel[h.slide_dof] = data.qvel[h.turn_dof] = 0.0
+        self._lock(data, j)
 
     def as_array(self) -> np.ndarray:
         """``(C * 8,)`` engagement table: per hole the engaged part id (or -1) and the weld's
@@ -98,8 +203,10 @@ class Threads:
         return np.concatenate([self.engaged[:, None].astype(np.float64), self.relpose], axis=1).ravel()
 
     def load_array(self, data: mujoco.MjData, arr: np.ndarray) -> None:
-        """Restore an engagement table written by :meth:`as_array`."""
+        """Restore an engagement table written by :meth:`as_array`. A hole whose leg changes
+        (or that is free) is locked where its nut is now (see :meth:`load_extra`)."""
         arr = np.asarray(arr, dtype=np.float64).reshape(len(self.holes), 8)
+        before = self.engaged.copy()
         self.engaged = arr[:, 0].round().astype(np.int64)
         self.relpose = arr[:, 1:].copy()
         for j, h in enumerate(self.holes):
@@ -108,10 +215,41 @@ class Threads:
                 if active:
                     self._write_weld(eq, self.relpose[j])
                 data.eq_active[eq] = int(active)
+            if self.engaged[j] < 0 or self.engaged[j] != before[j]:
+                self._lock(data, j)
         self._apply_collisions()
+
+    EXTRA = 5
+
+    def extra_array(self, data: mujoco.MjData) -> np.ndarray:
+        """``(C * 5,)``: per hole the hinge's friction loss for the next step (N m), whether it
+        is locked (stuck), the lock angle (rad), the disarmed leg (or -1) and its yaw when it
+        came out."""
+        m = self.model
+        return np.stack([m.dof_frictionloss[self.turn_dofs], np.asarray(data.eq_active[self.locks], dtype=np.float64),
+                         m.eq_data[self.locks, 0], self.disarmed.astype(np.float64), self.disarm_yaw],
+                        axis=1).ravel()
+
+    def load_extra(self, data: mujoco.MjData, arr: np.ndarray) -> None:
+        """Restore a table written by :meth:`extra_array` (after :meth:`load_array`)."""
+        arr = np.asarray(arr, dtype=np.float64).reshape(len(self.holes), self.EXTRA)
+        m = self.model
+        m.dof_frictionloss[self.turn_dofs] = arr[:, 0]
+        data.eq_active[self.locks] = (arr[:, 1] > 0.5).astype(data.eq_active.dtype)
+        m.eq_data[self.locks, 0] = arr[:, 2]
+        self.disarmed = arr[:, 3].round().astype(np.int64)
+        self.disarm_yaw = arr[:, 4].copy()
+
+    def _lock(self, data: mujoco.MjData, j: int) -> None:
+        """Stick: lock hole ``j``'s hinge where it is now, no friction loss row."""
+        h = self.holes[j]
+        self.model.eq_data[h.lock, 0] = data.qpos[h.turn_qpos]
+        data.eq_active[h.lock] = 1
+        self.model.dof_frictionloss[h.turn_dof] = 0.0
 
     def _apply_collisions(self) -> None:
         engaged = set(int(i) for i in self.engaged if i >= 0)
+        self.n_engaged = len(engaged)
         for i, gs in self.peg_geoms.items():
             on = i not in engaged
             for g, ct, ca in zip(gs, self._peg_contype[i], self._peg_conaff[i]):
@@ -125,9 +263,59 @@ class Threads:
         ed[6:10] = rel[3:7]
         ed[10] = 1.0  # torque scale
 
+    # --------------------------------------------------------------- friction
+    _EQ = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+    _FRICTION = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
+    _INTERIOR = int(mujoco.mjtConstraintState.mjCNSTRSTATE_QUADRATIC)
+
+    def after_step(self, data: mujoco.MjData) -> None:
+        """After a physics step: stick or slip each engaged thread from the forces that step
+        solved (see the module doc)."""
+        C = len(self.holes)
+        f, m = self.friction, self.model
+        force = data.efc_force
+        active = data.eq_active[self.locks]
+        lock_row = C + np.cumsum(active) - 1  # row of each active lock
+        for j in np.flatnonzero(self.engaged >= 0):
+            lam = abs(force[j])
+            self.load[j] = lam / self.k
+            limit = f.base + self.load_gain * lam
+            dof = self.turn_dofs[j]
+            m.dof_damping[dof] = f.damping + f.drag * abs(data.qvel[dof])
+            if active[j]:
+                lam_lock = force[lock_row[j]]
+                # Seated, a torque screwing further in only clamps the seat: it never slips.
+                seated_tight = data.qpos[self.slide_qpos[j]] < 1e-4 and lam_lock * self.spec.thread.handedness > 0
+                if abs(lam_lock) > limit and not seated_tight:  # slip
+                    data.eq_active[self.locks[j]] = 0
+                    m.dof_frictionloss[dof] = limit
+            else:
+                n = data.nefc
+                rows = np.flatnonzero((data.efc_id[:n] == dof) & (data.efc_type[:n] == self._FRICTION))
+                if len(rows) and data.efc_state[rows[0]] == self._INTERIOR:  # would stand still: stick
+                    self._lock(data, j)
+                else:
+                    m.dof_frictionloss[dof] = limit
+
+    def flank_load(self, contact: int) -> float:
+        """Axial force (N) the thread of ``contact`` carried in the last physics step."""
+        return float(self.load[contact])
+
     # ------------------------------------------------------------- engagement
+    def release_turned_out(self, data: mujoco.MjData) -> list[tuple[int, int]]:
+        """Disengage every leg turned back out past the thread's start; returns those
+        ``(part id, contact id)`` pairs."""
+        out = []
+        if self.n_engaged:
+            for j in np.flatnonzero(self.engaged >= 0):
+                if data.qpos[self.slide_qpos[j]] > self.s_off:
+                    out.append((int(self.engaged[j]), int(j)))
+                    self.disengage(data, int(j))
+        return out
+
     def update(self, data: mujoco.MjData) -> list[tuple[int, int]]:
-        """Engage every leg whose peg sits aligned on a free hole's thread entry.
+        """Re-arm disarmed pairs and engage every leg whose peg sits aligned on a free hole's
+        thread entry.
 
         Uses the body poses in ``data`` (``xpos``/``xmat``). Returns the new
         ``(part id, contact id)`` engagements.
@@ -137,33 +325,41 @@ class Threads:
         faces = data.site_xpos[self.hole_sites]
         d2 = ((ends[:, None, :] - faces[None, :, :]) ** 2).sum(-1)
         if d2.min() > 0.03**2:
+            if (self.disarmed >= 0).any():
+                self.disarmed[:] = -1  # every peg is far from every hole: lifted clear
             return []
         new = []
         Tb = _body_pose(data, self.part_bodies[self.base])
         Tb_inv = pose_inv(Tb)
-        th = self.spec.thread
+        th, f = self.spec.thread, self.friction
         for i in self.legs:
             if i in self.engaged:
                 continue
             Tl = Tb_inv @ _body_pose(data, self.part_bodies[i])  # leg in tabletop frame
             axis = Tl[:3, 1]
-            if axis[1] < np.cos(th.max_tilt):
-                continue
             end = Tl[:3, 3] - self.peg_end * axis
             dxz = np.hypot(end[0] - self.hole_xz[:, 0], end[2] - self.hole_xz[:, 1])
             j = int(np.argmin(dxz))
+            height = Tl[1, 3] - self.seat_y[j]  # leg frame height above seated, along the axis
+            if self.disarmed[j] == i:
+                yaw = np.arctan2(Tl[0, 2], Tl[2, 2])
+                turned_in = -th.handedness * _wrap(yaw - self.disarm_yaw[j])
+                if height > th.engage_height + f.rearm_lift or dxz[j] > th.hole_radius or turned_in > f.rearm_turn:
+                    self.disarmed[j] = -1
+                else:
+                    continue
+            if axis[1] < np.cos(f.max_tilt):
+                continue
             if dxz[j] > self.capture_radius or self.engaged[j] >= 0:
                 continue
-            height = Tl[1, 3] - self.seat_y[j]  # leg frame height above seated, along the axis
-            if height > th.engage_height + 1e-3 or height < 0.0:
+            if not (th.engage_height - f.engage_band[0] <= height <= th.engage_height + f.engage_band[1]):
                 continue
-            self._engage(data, i, j, Tb, Tl, height)
+            self._engage(data, i, j, Tl, height)
             new.append((i, j))
         return new
 
-    def _engage(self, data, i: int, j: int, Tb: np.ndarray, Tl: np.ndarray, height: float) -> None:
+    def _engage(self, data, i: int, j: int, Tl: np.ndarray, height: float) -> None:
         h = self.holes[j]
-        th = self.spec.thread
         sym = 2.0 * np.pi / self.spec.parts[i].symmetry
         # Leg yaw about the hole axis, relative to the tabletop (rotation about +y).
         yaw = np.arctan2(Tl[0, 2], Tl[2, 2])
@@ -171,29 +367,46 @@ class Threads:
         n = np.floor((height / self.k - yaw) / sym)
         theta = yaw + n * sym
         s = self.k * theta
-        s_max = th.engage_height + 0.004
-        while s > s_max:
-            theta -= sym
-            s = self.k * theta
         while s < 0:
             theta += sym
             s = self.k * theta
         data.qpos[h.turn_qpos] = theta
         data.qpos[h.slide_qpos] = s
         data.qvel[h.turn_dof] = data.qvel[h.slide_dof] = 0.0
-        mujoco.mj_kinematics(self.model, data)
-        Tn = _body_pose(data, h.nut_body)
-        Tleg = _body_pose(data, self.part_bodies[i])
-        rel = pose_inv(Tn) @ Tleg
-        self.relpose[j] = np.concatenate([rel[:3, 3], mat_to_quat(rel[:3, :3])])
+        # Coaxial weld: the leg's frame at the nut's, turned by yaw - theta (= -n symmetry
+        # turns) about the axis; the solver pulls the leg into line.
+        a = yaw - theta
+        self.relpose[j] = np.array([0.0, 0.0, 0.0, np.cos(a / 2), 0.0, np.sin(a / 2), 0.0])
         self._write_weld(h.welds[i], self.relpose[j])
         data.eq_active[h.welds[i]] = 1
+        self._lock(data, j)
         self.engaged[j] = i
+        self._apply_collisions()
+
+    def disengage(self, data: mujoco.MjData, contact: int) -> None:
+        """Release the leg engaged in ``contact`` (weld off, peg contacts on); the pair is
+        disarmed until the leg is lifted clear or turned in (see the module doc)."""
+        j = int(contact)
+        i = int(self.engaged[j])
+        if i < 0:
+            return
+        h = self.holes[j]
+        data.eq_active[h.welds[i]] = 0
+        Tl = pose_inv(_body_pose(data, self.part_bodies[self.base])) @ _body_pose(data, self.part_bodies[i])
+        self.disarmed[j] = i
+        self.disarm_yaw[j] = float(np.arctan2(Tl[0, 2], Tl[2, 2]))
+        self.engaged[j] = -1
+        self.relpose[j] = 0.0
+        self._park(data, j)
         self._apply_collisions()
 
     def height_above_seat(self, data: mujoco.MjData, contact: int) -> float:
         """Nut slide (m above seated) of an engaged hole."""
         return float(data.qpos[self.holes[contact].slide_qpos])
+
+
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2.0 * np.pi) - np.pi)
 
 
 def _body_pose(data: mujoco.MjData, body: int) -> np.ndarray:
