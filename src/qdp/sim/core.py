@@ -117,6 +117,10 @@ class AssemblySim:
             self.robot.torque_limits, self.robot.null_qpos, config.gains,
         )
         self.threads = Threads(m, self.spec, self.part_bodies)
+        # angular dofs of every part and nut hinge: watched for spin while a thread is engaged
+        self._spin_dofs = np.concatenate(
+            [np.arange(a + 3, a + 6) for a in self.part_dofs] + [self.threads.turn_dofs]
+        )
         self.finger_bodies = np.array(
             [m.body(n).id for n in ("panda_leftfinger", "panda_rightfinger")]
         )
@@ -241,11 +245,20 @@ class AssemblySim:
             d.ctrl[self.arm_act] = self.osc.torque()
             if threads.n_engaged:
                 for _ in range(cfg.osc_every):
-                    mujoco.mj_step(m, d)
-                    threads.after_step(d)
+                    # A tumbling assembly (a weld between two free bodies) cannot be followed
+                    # at more than ~0.25 rad a step: split such steps.
+                    spin = float(np.abs(d.qvel[self._spin_dofs]).max()) * cfg.timestep
+                    n = 1 if spin < self.MAX_TURN_PER_STEP else min(int(np.ceil(spin / self.MAX_TURN_PER_STEP)), 16)
+                    if n > 1:
+                        m.opt.timestep = cfg.timestep / n
+                    for _ in range(n):
+                        mujoco.mj_step(m, d)
+                        threads.after_step(d)
+                        if threads.n_engaged:
+                            self.released += threads.release_turned_out(d)
+                    m.opt.timestep = cfg.timestep
             else:
                 mujoco.mj_step(m, d, cfg.osc_every)
-            self.released += threads.release_turned_out(d)
             new += threads.update(d)
         self._check_stable(warnings_before)
         self._sync_observables()
@@ -263,6 +276,8 @@ class AssemblySim:
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
         mujoco.mj_collision(m, d)
+
+    MAX_TURN_PER_STEP = 0.05  # rad
 
     _BAD = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
 

@@ -92,6 +92,11 @@ def _lookat_quat(pos, target) -> np.ndarray:
 # at 30 N and tunnel through the floor at 80 N). A time constant of twice the physics step is
 # the stiffest MuJoCo integrates stably. Pads (priority 2) and the world (priority 1) keep
 # their own parameters in contacts with parts.
+# An engaged leg's body geoms take this contact type instead of PART_BIT (qdp.sim.thread):
+# they keep touching other legs, the robot and the world but not the tabletop they are welded
+# to, whose contacts with them would only fight the weld.
+ENGAGED_BIT = 32
+
 PART_CONTACT = 'solref="0.004 1" solimp="0.995 0.999 0.0005"'
 
 
@@ -162,7 +167,7 @@ def _tabletop_xml(spec: FurnitureSpec, i: int, mesh_name: str) -> str:
         nuts.append(
             f"""
         <body name="{c.name}_nut" pos="{x:.6g} {y_seat:.6g} {z:.6g}">
-          <inertial pos="0 0 0" mass="0.005" diaginertia="1e-6 1e-6 1e-6"/>
+          <inertial pos="0 0 0" mass="0.01" diaginertia="4e-6 4e-6 4e-6"/>
           <joint name="{c.name}_turn" type="hinge" axis="0 1 0" limited="false"
                  damping="{THREAD_FRICTION.damping:.6g}" frictionloss="0"
                  solreffriction="0.004 1" solimpfriction="0.99 0.999 0.0001"/>
@@ -196,7 +201,7 @@ def _leg_xml(spec: FurnitureSpec, i: int, mesh_name: str, variant: str = "nomina
     peg_half = 0.5 * th.peg_length
     foot = th.peg_radius / np.sqrt(2.0)  # square inscribed in the peg's end
     hw = part.half_extents[0]
-    aff = ROBOT_BIT | PART_BIT | PEG_BIT | WORLD_BIT
+    aff = ROBOT_BIT | PART_BIT | PEG_BIT | WORLD_BIT | ENGAGED_BIT
     col_attr = (f'contype="{PART_BIT}" conaffinity="{aff}" group="3" '
                 f'friction="{part.friction} 0.005 0.0001" {PART_CONTACT}')
     if variant == "twisted":

@@ -162,6 +162,17 @@ class Threads:
         }
         self._peg_contype = {i: [int(model.geom_contype[g]) for g in gs] for i, gs in self.peg_geoms.items()}
         self._peg_conaff = {i: [int(model.geom_conaffinity[g]) for g in gs] for i, gs in self.peg_geoms.items()}
+        # Body geoms of each leg (contype PART): while engaged, contype ENGAGED instead and no
+        # PART affinity, so they stop touching the tabletop (see qdp.sim.scene.ENGAGED_BIT).
+        from qdp.sim.robots import PART_BIT
+        from qdp.sim.scene import ENGAGED_BIT
+
+        self._part_bit, self._engaged_bit = PART_BIT, ENGAGED_BIT
+        self.body_geoms = {
+            i: [int(g) for g in np.flatnonzero((model.geom_bodyid == part_bodies[i]) & (model.geom_contype == PART_BIT))]
+            for i in self.legs
+        }
+        self._body_conaff = {i: [int(model.geom_conaffinity[g]) for g in gs] for i, gs in self.body_geoms.items()}
         th = spec.thread
         self.peg_end = spec.peg_end_offset
         self.seat_y = np.array([c.pose[1, 3] for c in spec.contacts])
@@ -195,6 +206,7 @@ class Threads:
         data.qpos[h.slide_qpos] = s
         data.qpos[h.turn_qpos] = s / self.k
         data.qvel[h.slide_dof] = data.qvel[h.turn_dof] = 0.0
+        self.model.dof_damping[h.turn_dof] = self.friction.damping
         self._lock(data, j)
 
     def as_array(self) -> np.ndarray:
@@ -239,11 +251,19 @@ class Threads:
         m.eq_data[self.locks, 0] = arr[:, 2]
         self.disarmed = arr[:, 3].round().astype(np.int64)
         self.disarm_yaw = arr[:, 4].copy()
+        # the drag's damping is a function of the hinge speed, as after_step left it
+        f = self.friction
+        for j, dof in enumerate(self.turn_dofs):
+            m.dof_damping[dof] = f.damping + (f.drag * abs(data.qvel[dof]) if self.engaged[j] >= 0 else 0.0)
 
     def _lock(self, data: mujoco.MjData, j: int) -> None:
-        """Stick: lock hole ``j``'s hinge where it is now, no friction loss row."""
+        """Stick: lock hole ``j``'s hinge where it is now, no friction loss row. The angle is
+        kept inside the slide's range (the soft seat lets the slide dip a fraction of a
+        millimetre below it): a lock below the seat would fight the seat's limit through the
+        coupling with forces of kilonewtons."""
         h = self.holes[j]
-        self.model.eq_data[h.lock, 0] = data.qpos[h.turn_qpos]
+        lo, hi = self.model.jnt_range[self.model.dof_jntid[h.slide_dof]]
+        self.model.eq_data[h.lock, 0] = np.clip(data.qpos[h.turn_qpos], lo / self.k, hi / self.k)
         data.eq_active[h.lock] = 1
         self.model.dof_frictionloss[h.turn_dof] = 0.0
 
@@ -255,6 +275,9 @@ class Threads:
             for g, ct, ca in zip(gs, self._peg_contype[i], self._peg_conaff[i]):
                 self.model.geom_contype[g] = ct if on else 0
                 self.model.geom_conaffinity[g] = ca if on else 0
+            for g, ca in zip(self.body_geoms[i], self._body_conaff[i]):
+                self.model.geom_contype[g] = self._part_bit if on else self._engaged_bit
+                self.model.geom_conaffinity[g] = ca if on else ca & ~self._part_bit
 
     def _write_weld(self, eq: int, rel: np.ndarray) -> None:
         ed = self.model.eq_data[eq]
