@@ -244,25 +244,38 @@ class AssemblySim:
         for _ in range(cfg.substeps // cfg.osc_every):
             d.ctrl[self.arm_act] = self.osc.torque()
             if threads.n_engaged:
-                for _ in range(cfg.osc_every):
-                    # A tumbling assembly (a weld between two free bodies) cannot be followed
-                    # at more than ~0.25 rad a step: split such steps.
-                    spin = float(np.abs(d.qvel[self._spin_dofs]).max()) * cfg.timestep
-                    n = 1 if spin < self.MAX_TURN_PER_STEP else min(int(np.ceil(spin / self.MAX_TURN_PER_STEP)), 16)
-                    if n > 1:
-                        m.opt.timestep = cfg.timestep / n
-                    for _ in range(n):
-                        mujoco.mj_step(m, d)
-                        threads.after_step(d)
-                        if threads.n_engaged:
-                            self.released += threads.release_turned_out(d)
-                    m.opt.timestep = cfg.timestep
+                spin = float(np.abs(d.qvel[self._spin_dofs]).max()) * cfg.timestep
+                if spin < self.MAX_TURN_PER_STEP and threads.all_stuck(d):
+                    # Every thread stuck: run the chunk in C and check for slip at its end (a
+                    # thread starts to slip at most osc_every steps late, never creeps).
+                    mujoco.mj_step(m, d, cfg.osc_every)
+                    threads.after_step(d)
+                else:
+                    self._step_threads_sliding(m, d, spin)
             else:
                 mujoco.mj_step(m, d, cfg.osc_every)
             new += threads.update(d)
         self._check_stable(warnings_before)
         self._sync_observables()
         return new
+
+    def _step_threads_sliding(self, m, d, spin: float) -> None:
+        """``osc_every`` physics steps one at a time, each followed by the threads' stick/slip
+        update. A tumbling assembly (a weld between two free bodies) cannot be followed at
+        more than ~0.05 rad a step: such steps are split (up to 16)."""
+        cfg, threads = self.config, self.threads
+        for k in range(cfg.osc_every):
+            if k:
+                spin = float(np.abs(d.qvel[self._spin_dofs]).max()) * cfg.timestep
+            n = 1 if spin < self.MAX_TURN_PER_STEP else min(int(np.ceil(spin / self.MAX_TURN_PER_STEP)), 16)
+            if n > 1:
+                m.opt.timestep = cfg.timestep / n
+            for _ in range(n):
+                mujoco.mj_step(m, d)
+                threads.after_step(d)
+                if threads.n_engaged:
+                    self.released += threads.release_turned_out(d)
+            m.opt.timestep = cfg.timestep
 
     def _sync_observables(self) -> None:
         """Bring poses, velocities and contacts in line with the integrated state, so that what

@@ -150,6 +150,12 @@ class Threads:
         if ids != list(range(2 * C)):
             raise RuntimeError(f"thread couplings and locks must be equalities 0..{2 * C - 1}, got {ids}")
         self.locks = np.array([h.lock for h in self.holes])
+        self._lock_ids = [int(h.lock) for h in self.holes]
+        self._turn_dofs = [int(h.turn_dof) for h in self.holes]
+        self._slide_qpos = [int(h.slide_qpos) for h in self.holes]
+        self._handedness = int(spec.thread.handedness)
+        if np.any(np.delete(model.dof_frictionloss, self._turn_dofs) > 0) or model.ntendon:
+            raise RuntimeError("after_step's row count assumes the nut hinges are the only dofs with friction loss")
         self.turn_dofs = np.array([h.turn_dof for h in self.holes])
         self.slide_qpos = np.array([h.slide_qpos for h in self.holes])
         # friction loss per unit coupling force (torque units): mu r_m / k
@@ -185,6 +191,7 @@ class Threads:
         self.disarmed = -np.ones(C, dtype=np.int64)  # leg that may not catch again (yet), or -1
         self.disarm_yaw = np.zeros(C)  # its yaw (rad, about the hole axis) when it came out
         self.n_engaged = 0
+        self._engaged_holes: list[int] = []
         self.load = np.zeros(C)  # axial flank load (N) of the last physics step
 
     # ------------------------------------------------------------------ state
@@ -270,6 +277,7 @@ class Threads:
     def _apply_collisions(self) -> None:
         engaged = set(int(i) for i in self.engaged if i >= 0)
         self.n_engaged = len(engaged)
+        self._engaged_holes = [int(j) for j in np.flatnonzero(self.engaged >= 0)]
         for i, gs in self.peg_geoms.items():
             on = i not in engaged
             for g, ct, ca in zip(gs, self._peg_contype[i], self._peg_conaff[i]):
@@ -293,32 +301,61 @@ class Threads:
 
     def after_step(self, data: mujoco.MjData) -> None:
         """After a physics step: stick or slip each engaged thread from the forces that step
-        solved (see the module doc)."""
+        solved (see the module doc). Plain Python on a handful of scalars: it runs after
+        every physics step while a thread slides."""
+        eng = self._engaged_holes
+        if not eng:
+            return
         C = len(self.holes)
         f, m = self.friction, self.model
-        force = data.efc_force
-        active = data.eq_active[self.locks]
-        lock_row = C + np.cumsum(active) - 1  # row of each active lock
-        for j in np.flatnonzero(self.engaged >= 0):
+        force, active, qvel = data.efc_force, data.eq_active, data.qvel
+        frictionloss = m.dof_frictionloss
+        # Constraint rows of this step, in MuJoCo's order: couplings (always active), active
+        # locks, active welds (6 rows), then dof friction of the sliding hinges in dof order.
+        lock_row, row, n_welds = {}, C, 0
+        for j in range(C):
+            if active[self._lock_ids[j]]:
+                lock_row[j] = row
+                row += 1
+        for j in eng:
+            n_welds += 1  # one active weld per engaged hole
+        row += 6 * n_welds
+        friction_row = {}
+        for j in range(C):
+            if frictionloss[self._turn_dofs[j]] > 0.0:
+                friction_row[j] = row
+                row += 1
+        if row > data.nefc:
+            return  # not this step's constraints: MuJoCo reset the data after a divergence
+        for j in eng:
             lam = abs(force[j])
             self.load[j] = lam / self.k
             limit = f.base + self.load_gain * lam
-            dof = self.turn_dofs[j]
-            m.dof_damping[dof] = f.damping + f.drag * abs(data.qvel[dof])
-            if active[j]:
+            dof = self._turn_dofs[j]
+            w = qvel[dof]
+            m.dof_damping[dof] = f.damping + f.drag * (w if w > 0 else -w)
+            if j in lock_row:
                 lam_lock = force[lock_row[j]]
                 # Seated, a torque screwing further in only clamps the seat: it never slips.
-                seated_tight = data.qpos[self.slide_qpos[j]] < 1e-4 and lam_lock * self.spec.thread.handedness > 0
-                if abs(lam_lock) > limit and not seated_tight:  # slip
-                    data.eq_active[self.locks[j]] = 0
-                    m.dof_frictionloss[dof] = limit
+                if lam_lock * self._handedness > 0 and data.qpos[self._slide_qpos[j]] < 1e-4:
+                    continue
+                if abs(lam_lock) > limit:  # slip
+                    active[self._lock_ids[j]] = 0
+                    frictionloss[dof] = limit
             else:
-                n = data.nefc
-                rows = np.flatnonzero((data.efc_id[:n] == dof) & (data.efc_type[:n] == self._FRICTION))
-                if len(rows) and data.efc_state[rows[0]] == self._INTERIOR:  # would stand still: stick
+                r = friction_row.get(j)
+                if r is not None and data.efc_state[r] == self._INTERIOR:  # would stand still: stick
                     self._lock(data, j)
                 else:
-                    m.dof_frictionloss[dof] = limit
+                    frictionloss[dof] = limit
+
+    def all_stuck(self, data: mujoco.MjData) -> bool:
+        """Every engaged thread is locked (none slides)."""
+        active = data.eq_active
+        for j in self._engaged_holes:
+            if not active[self._lock_ids[j]]:
+                return False
+        return True
 
     def flank_load(self, contact: int) -> float:
         """Axial force (N) the thread of ``contact`` carried in the last physics step."""
@@ -329,11 +366,12 @@ class Threads:
         """Disengage every leg turned back out past the thread's start; returns those
         ``(part id, contact id)`` pairs."""
         out = []
-        if self.n_engaged:
-            for j in np.flatnonzero(self.engaged >= 0):
-                if data.qpos[self.slide_qpos[j]] > self.s_off:
-                    out.append((int(self.engaged[j]), int(j)))
-                    self.disengage(data, int(j))
+        qpos = data.qpos
+        for j in self._engaged_holes:
+            if qpos[self._slide_qpos[j]] > self.s_off:
+                out.append((int(self.engaged[j]), j))
+        for i, j in out:
+            self.disengage(data, j)
         return out
 
     def update(self, data: mujoco.MjData) -> list[tuple[int, int]]:
