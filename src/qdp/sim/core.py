@@ -141,6 +141,7 @@ class AssemblySim:
         self.grip_closed = False
         self.unstable = False
         self.released: list[tuple[int, int]] = []
+        self._sym_stack: dict[int, np.ndarray] = {}
 
     # ------------------------------------------------------------------ reset
     def reset(self, part_poses: np.ndarray, assembled: dict[int, int] | None = None,
@@ -360,19 +361,32 @@ class AssemblySim:
         """``{part id: contact id}`` of legs assembled in the hole they are engaged in.
 
         Equivalent to :func:`qdp.assembly.predicates.assembled_pairs` here, since a peg cannot
-        pass a hole's thread entry without engaging, but checks only engaged pairs.
+        pass a hole's thread entry without engaging, but checks only engaged pairs (the same
+        arithmetic as :func:`qdp.assembly.predicates.within_assembly_tolerance`, over a
+        stack of the symmetric rotations at once).
         """
-        from qdp.assembly.predicates import relative_pose, within_assembly_tolerance
+        from qdp.assembly.predicates import _symmetric_rotations
+        from qdp.assembly.transforms import pose_inv
 
         out = {}
-        base = self.part_bodies[self.spec.part_id(self.spec.base)]
-        Tb = _body_pose(self.data, base)
+        if not self.threads.n_engaged:
+            return out
+        spec = self.spec
+        tol_pos = np.asarray(spec.tolerance.pos)
+        base = self.part_bodies[spec.part_id(spec.base)]
+        Tb_inv = pose_inv(_body_pose(self.data, base))
         for j, i in enumerate(self.threads.engaged):
             if i < 0:
                 continue
-            rel = relative_pose(Tb, _body_pose(self.data, self.part_bodies[i]))
-            target = self.spec.contacts[j].pose
-            if within_assembly_tolerance(self.spec, rel, target, self.spec.parts[i].symmetry):
+            rel = Tb_inv @ _body_pose(self.data, self.part_bodies[i])
+            target = spec.contacts[j].pose
+            if np.any(np.abs(rel[:3, 3] - target[:3, 3]) > tol_pos):
+                continue
+            S = self._sym_stack.get(int(i))
+            if S is None:
+                S = self._sym_stack[int(i)] = np.stack(list(_symmetric_rotations(spec.parts[i].symmetry)))
+            cos = np.sum((rel[:3, :3] @ S) * target[:3, :3], axis=1).min(axis=1).max()
+            if cos >= spec.tolerance.cos:
                 out[int(i)] = j
         return out
 

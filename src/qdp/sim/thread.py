@@ -381,8 +381,11 @@ class Threads:
         Uses the body poses in ``data`` (``xpos``/``xmat``). Returns the new
         ``(part id, contact id)`` engagements.
         """
-        # Fast path: no peg end within 3 cm of a hole's face centre.
-        ends = data.site_xpos[self.peg_end_sites]
+        # Fast path: no free leg's peg end within 3 cm of a hole's face centre.
+        if self.n_engaged == len(self.legs):
+            return []
+        free = [k for k, i in enumerate(self.legs) if i not in self.engaged] if self.n_engaged else slice(None)
+        ends = data.site_xpos[self.peg_end_sites[free]]
         faces = data.site_xpos[self.hole_sites]
         d2 = ((ends[:, None, :] - faces[None, :, :]) ** 2).sum(-1)
         if d2.min() > 0.03**2:
