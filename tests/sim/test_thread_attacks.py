@@ -231,7 +231,8 @@ def test_torque_advances_the_leg_10_mm_per_turn(env):
 
 def breakaway_torque(env, axial: float, direction: float = -1.0, step: float = 0.001, start: float = 0.0):
     """Smallest torque (N m, in steps of ``step``) about the axis that turns an engaged leg by
-    more than 2 degrees in one control step while ``axial`` N pushes it in (+) or pulls (-)."""
+    more than 2 degrees in one control step while ``axial`` N pushes it in (+) or pulls (-,
+    the tabletop held down by as much)."""
     _reset(env)
     _engage(env)
     _screw_to(env, 0.009)
@@ -239,7 +240,8 @@ def breakaway_torque(env, axial: float, direction: float = -1.0, step: float = 0
     while tq < 0.5:
         r = _rel(env)
         yaw0 = np.arctan2(r[0, 2], r[2, 2])
-        _step(env, 1, force=-axial * _axis(env), torque=direction * tq * _axis(env))
+        _step(env, 1, force=-axial * _axis(env), torque=direction * tq * _axis(env),
+              top_force=axial * _axis(env) if axial < 0 else None)
         r = _rel(env)
         if abs(wrap_angle(np.arctan2(r[0, 2], r[2, 2]) - yaw0)) > np.deg2rad(2.0):
             return tq
@@ -409,3 +411,60 @@ def test_a_restored_engaged_state_steps_on_bit_identically(env):
     b = [_step(env, 1, torque=-0.01 * _axis(env))[0]["parts"] for _ in range(4)]
     for x, y in zip(a, b):
         assert np.array_equal(x, y)
+
+
+def test_the_stick_slip_update_reads_the_rows_mujoco_built(env):
+    """Threads.after_step counts constraint rows instead of searching them: check the count
+    against MuJoCo's own row types and ids while a thread slides and others are locked."""
+    _reset(env)
+    _engage(env)
+    sim = env.sim
+    m, d, th = sim.model, sim.data, sim.threads
+    body = sim.part_bodies[LEG]
+    d.xfrc_applied[body, 3:] = -0.01 * _axis(env)
+    seen_sliding = False
+    for _ in range(60):
+        mujoco.mj_step(m, d)
+        C = len(th.holes)
+        types, ids = d.efc_type[:d.nefc], d.efc_id[:d.nefc]
+        assert list(ids[:C]) == list(range(C)) and (types[:C] == mujoco.mjtConstraint.mjCNSTR_EQUALITY).all()
+        locked = [j for j in range(C) if d.eq_active[th.locks[j]]]
+        assert list(ids[C:C + len(locked)]) == [th.locks[j] for j in locked]
+        fr = np.flatnonzero(types == mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
+        expected_start = C + len(locked) + 6 * th.n_engaged
+        if len(fr):
+            seen_sliding = True
+            assert fr[0] == expected_start and ids[fr[0]] == th.holes[HOLE].turn_dof
+        th.after_step(d)
+    d.xfrc_applied[body] = 0.0
+    assert seen_sliding
+
+
+@pytest.mark.slow
+def test_the_expert_seats_a_leg_without_turning_the_tabletop():
+    """Screwing at the torques the expert produces turns the leg, not the tabletop: from the
+    start of the screw skill until the leg is seated the tabletop (in the fixture) turns
+    < 2 degrees (measured 0.003-0.02 degrees on seeds 0, 3, 4)."""
+    from qdp.assembly.skills import Skill
+    from qdp.evaluation.rollout import run_task
+    from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
+
+    env = AssemblyEnv(furniture="one_leg", randomness="med")
+    obs, _ = env.reset(seed=0)
+    order = random_assembly_order(env.furniture, np.random.default_rng(0), parts=obs["parts"])
+    seen = {}
+
+    def hook(obs, action, q, first):
+        if q.skill != Skill.SCREW:
+            return
+        T = env.sim.part_poses()[0]
+        yaw = np.arctan2(T[1, 0], T[0, 0])
+        seen.setdefault("start", yaw)
+        j = np.flatnonzero(env.sim.threads.engaged == LEG)
+        if len(j) and env.sim.threads.height_above_seat(env.sim.data, int(j[0])) < 2e-4:
+            seen.setdefault("seated", yaw)
+
+    res, _ = run_task(env, ExpertPolicy(env.furniture, seed=0), task_queries(env.furniture, order),
+                      seed=0, order=order, obs=obs, on_step=hook)
+    assert res.success and "seated" in seen
+    assert abs(np.rad2deg(wrap_angle(seen["seated"] - seen["start"]))) < 2.0
