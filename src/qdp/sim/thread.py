@@ -25,8 +25,15 @@ the lock's solved torque exceeds the limit computed from the same solve, the loc
 off and the hinge gets a friction loss equal to the limit (the kinetic friction, updated every
 physics step from that step's flank load); when the solver finds the friction loss no longer
 saturated (the thread would stand still), the lock is switched on again where the hinge is.
-:meth:`Threads.after_step` does this after every physics step while a leg is engaged. Free
-holes keep their nut locked at the thread entry. The lock states, lock angles and friction
+:meth:`Threads.after_step` does this after every physics step while a thread slides; while
+every engaged thread is stuck the simulator steps a whole control chunk (``osc_every`` steps)
+in C and checks for slip at its end, so a thread starts to slip up to 20 ms late (it never
+creeps). Free holes keep their nut locked at the thread entry. A drag ``drag * omega**2`` on
+the hinge bounds the spin a large torque gives a 23 g leg, and the simulator splits physics
+steps while anything spins faster than 0.05 rad a step (a weld between two free bodies cannot
+be followed beyond that: random 20 N / 0.5 N m wrenches tumble the whole assembly).
+An engaged leg's body geoms stop touching the tabletop they are welded to
+(:data:`qdp.sim.scene.ENGAGED_BIT`); the seat is the slide's lower limit. The lock states, lock angles and friction
 losses are part of the saved state, so a restored state steps on exactly as the original.
 
 Engagement (:meth:`Threads.update`, every ``osc_every`` physics steps):
