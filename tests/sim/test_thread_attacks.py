@@ -67,13 +67,19 @@ def _place(env, lift=0.0003, off=(0.0, 0.0), tilt_deg=0.0, yaw=0.2):
 
 def _step(env, n=1, force=None, torque=None, top_force=None):
     """``n`` control steps with a force and torque (world, N and N m) on the leg's centre of
-    mass, and optionally a force on the tabletop's (to pull the two apart)."""
-    body, top = env.sim.part_bodies[LEG], env.sim.part_bodies[0]
+    mass, and optionally a force on the tabletop at the hole (to pull the two apart: at the
+    tabletop's centre it would tip the tabletop over its far edge)."""
+    sim = env.sim
+    body, top = sim.part_bodies[LEG], sim.part_bodies[0]
     for _ in range(n):
-        xf = env.sim.data.xfrc_applied
+        xf = sim.data.xfrc_applied
         xf[body, :3] = 0.0 if force is None else force
         xf[body, 3:] = 0.0 if torque is None else torque
-        xf[top, :3] = 0.0 if top_force is None else top_force
+        if top_force is None:
+            xf[top] = 0.0
+        else:
+            arm = sim.data.site_xpos[sim.hole_sites[HOLE]] - sim.data.xipos[top]
+            xf[top, :3], xf[top, 3:] = top_force, np.cross(arm, top_force)
         obs, _, _, _, info = env.step(env._hold)
         if info["sim_unstable"]:
             break
@@ -236,12 +242,13 @@ def breakaway_torque(env, axial: float, direction: float = -1.0, step: float = 0
     _reset(env)
     _engage(env)
     _screw_to(env, 0.009)
+    hold = axial * _axis(env) if axial < 0 else None
+    _step(env, 5, force=-axial * _axis(env), top_force=hold)  # the load first, then the torque
     tq = start
     while tq < 0.5:
         r = _rel(env)
         yaw0 = np.arctan2(r[0, 2], r[2, 2])
-        _step(env, 1, force=-axial * _axis(env), torque=direction * tq * _axis(env),
-              top_force=axial * _axis(env) if axial < 0 else None)
+        _step(env, 1, force=-axial * _axis(env), torque=direction * tq * _axis(env), top_force=hold)
         r = _rel(env)
         if abs(wrap_angle(np.arctan2(r[0, 2], r[2, 2]) - yaw0)) > np.deg2rad(2.0):
             return tq
