@@ -229,8 +229,9 @@ class AssemblySim:
         """Advance one control period. Returns new thread engagements (disengagements of
         legs turned out are in :attr:`released`).
 
-        While a thread is engaged the physics runs one step at a time, the thread's flank
-        friction set from each step's solved load (:meth:`Threads.after_step`).
+        While a thread slides the physics runs one step at a time, its flank friction set
+        from each step's solved load (:meth:`Threads.after_step`); while every engaged thread
+        is stuck, a chunk of ``osc_every`` steps at a time with the slip check at its end.
 
         Raises :class:`SimulationUnstable` if the physics diverges.
         """

@@ -243,6 +243,8 @@ class Threads:
                 data.eq_active[eq] = int(active)
             if self.engaged[j] < 0 or self.engaged[j] != before[j]:
                 self._lock(data, j)
+                if self.engaged[j] < 0:
+                    self.model.dof_damping[h.turn_dof] = self.friction.damping
         self._apply_collisions()
 
     EXTRA = 5
