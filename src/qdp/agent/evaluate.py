@@ -12,7 +12,6 @@ where it stopped; a log of another configuration, simulator or model weights is 
 
 from __future__ import annotations
 
-import json
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass

@@ -25,7 +25,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
-import numpy as np
 
 from qdp.assembly.skills import SKILL_TIMEOUTS, Query, Skill
 from qdp.planner.benchmark import query_name

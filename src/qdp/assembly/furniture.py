@@ -74,7 +74,6 @@ class ThreadSpec:
         peg_length: length of the threaded peg, m.
         peg_radius: collision radius of the peg, m.
         hole_radius: half-width of the hole's aperture, m (``> peg_radius``: the clearance).
-        max_tilt: largest angle (rad) between peg and hole axes at which the thread catches.
         handedness: ``+1`` right-handed (screwing in turns clockwise seen from the hole's
             face, a negative rotation about the hole's *y* axis), ``-1`` left-handed.
     """
@@ -84,7 +83,6 @@ class ThreadSpec:
     peg_length: float = 0.025
     peg_radius: float = 0.0095
     hole_radius: float = 0.0110
-    max_tilt: float = np.deg2rad(10.0)
     handedness: int = 1
 
     @property

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, get_furniture
-from qdp.assembly.predicates import SceneState, relative_pose, within_assembly_tolerance
+from qdp.assembly.predicates import SceneState, _symmetric_rotations
 from qdp.assembly.transforms import make_pose, mat_to_quat, pose_inv, rot_x, rot_z
 from qdp.sim.controller import OSCGains, OperationalSpaceController
 from qdp.sim.robots import RobotSpec, get_robot
@@ -117,6 +117,10 @@ class AssemblySim:
             self.robot.torque_limits, self.robot.null_qpos, config.gains,
         )
         self.threads = Threads(m, self.spec, self.part_bodies)
+        # angular dofs of every part and nut hinge: watched for spin while a thread is engaged
+        self._spin_dofs = np.concatenate(
+            [np.arange(a + 3, a + 6) for a in self.part_dofs] + [self.threads.turn_dofs]
+        )
         self.finger_bodies = np.array(
             [m.body(n).id for n in ("panda_leftfinger", "panda_rightfinger")]
         )
@@ -136,6 +140,8 @@ class AssemblySim:
         self.target_mat = np.eye(3)
         self.grip_closed = False
         self.unstable = False
+        self.released: list[tuple[int, int]] = []
+        self._sym_stack: dict[int, np.ndarray] = {}
 
     # ------------------------------------------------------------------ reset
     def reset(self, part_poses: np.ndarray, assembled: dict[int, int] | None = None,
@@ -160,7 +166,9 @@ class AssemblySim:
         self.target_mat = d.site_xmat[self.tcp_site].reshape(3, 3).copy()
         self.grip_closed = False
         self._apply_gripper()
+        self._clear_warnings()
         self.unstable = False
+        self.released = []
 
     def seat(self, part: int, contact: int) -> None:
         """Put ``part`` seated and engaged in ``contact`` (for pre-assembled starts)."""
@@ -217,7 +225,12 @@ class AssemblySim:
         self.data.ctrl[self.finger_act] = w
 
     def control_step(self) -> list[tuple[int, int]]:
-        """Advance one control period. Returns new thread engagements.
+        """Advance one control period. Returns new thread engagements (disengagements of
+        legs turned out are in :attr:`released`).
+
+        While a thread slides the physics runs one step at a time, its flank friction set
+        from each step's solved load (:meth:`Threads.after_step`); while every engaged thread
+        is stuck, a chunk of ``osc_every`` steps at a time with the slip check at its end.
 
         Raises :class:`SimulationUnstable` if the physics diverges.
         """
@@ -226,14 +239,44 @@ class AssemblySim:
         self._apply_gripper()
         self.osc.set_target(self.target_pos, self.target_mat)
         new = []
+        self.released = []
+        threads = self.threads
         warnings_before = self._warnings()
         for _ in range(cfg.substeps // cfg.osc_every):
             d.ctrl[self.arm_act] = self.osc.torque()
-            mujoco.mj_step(m, d, cfg.osc_every)
-            new += self.threads.update(d)
+            if threads.n_engaged:
+                spin = float(np.abs(d.qvel[self._spin_dofs]).max()) * cfg.timestep
+                if spin < self.MAX_TURN_PER_STEP and threads.all_stuck(d):
+                    # Every thread stuck: run the chunk in C and check for slip at its end (a
+                    # thread starts to slip at most osc_every steps late, never creeps).
+                    mujoco.mj_step(m, d, cfg.osc_every)
+                    threads.after_step(d)
+                else:
+                    self._step_threads_sliding(m, d, spin)
+            else:
+                mujoco.mj_step(m, d, cfg.osc_every)
+            new += threads.update(d)
         self._check_stable(warnings_before)
         self._sync_observables()
         return new
+
+    def _step_threads_sliding(self, m, d, spin: float) -> None:
+        """``osc_every`` physics steps one at a time, each followed by the threads' stick/slip
+        update. A tumbling assembly (a weld between two free bodies) cannot be followed at
+        more than ~0.05 rad a step: such steps are split (up to 16)."""
+        cfg, threads = self.config, self.threads
+        for k in range(cfg.osc_every):
+            if k:
+                spin = float(np.abs(d.qvel[self._spin_dofs]).max()) * cfg.timestep
+            n = 1 if spin < self.MAX_TURN_PER_STEP else min(int(np.ceil(spin / self.MAX_TURN_PER_STEP)), 16)
+            if n > 1:
+                m.opt.timestep = cfg.timestep / n
+            for _ in range(n):
+                mujoco.mj_step(m, d)
+                threads.after_step(d)
+                if threads.n_engaged:
+                    self.released += threads.release_turned_out(d)
+            m.opt.timestep = cfg.timestep
 
     def _sync_observables(self) -> None:
         """Bring poses, velocities and contacts in line with the integrated state, so that what
@@ -248,6 +291,8 @@ class AssemblySim:
         mujoco.mj_comVel(m, d)
         mujoco.mj_collision(m, d)
 
+    MAX_TURN_PER_STEP = 0.05  # rad
+
     _BAD = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
 
     def _warnings(self) -> int:
@@ -255,10 +300,18 @@ class AssemblySim:
 
     def _check_stable(self, warnings_before: int) -> None:
         # MuJoCo checks positions, velocities and accelerations every step and resets the data
-        # when they are non-finite or huge; its warning counters say that it happened.
-        if self._warnings() > warnings_before:
+        # when they are non-finite or huge; its warning counters say that it happened. The
+        # counters are cleared whenever a state is loaded (reset, set_state), so a later
+        # divergence is always counted; a non-finite state is checked for as well.
+        d = self.data
+        if self._warnings() > warnings_before or not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
             self.unstable = True
             raise SimulationUnstable("physics diverged (non-finite or huge positions, velocities or accelerations)")
+
+    def _clear_warnings(self) -> None:
+        for w in self._BAD:
+            self.data.warning[w].number = 0
+            self.data.warning[w].lastinfo = 0
 
     # ---------------------------------------------------------------- reading
     def part_poses(self) -> np.ndarray:
@@ -308,17 +361,29 @@ class AssemblySim:
         """``{part id: contact id}`` of legs assembled in the hole they are engaged in.
 
         Equivalent to :func:`qdp.assembly.predicates.assembled_pairs` here, since a peg cannot
-        pass a hole's thread entry without engaging, but checks only engaged pairs.
+        pass a hole's thread entry without engaging, but checks only engaged pairs (the same
+        arithmetic as :func:`qdp.assembly.predicates.within_assembly_tolerance`, over a
+        stack of the symmetric rotations at once).
         """
         out = {}
-        base = self.part_bodies[self.spec.part_id(self.spec.base)]
-        Tb = _body_pose(self.data, base)
+        if not self.threads.n_engaged:
+            return out
+        spec = self.spec
+        tol_pos = np.asarray(spec.tolerance.pos)
+        base = self.part_bodies[spec.part_id(spec.base)]
+        Tb_inv = pose_inv(_body_pose(self.data, base))
         for j, i in enumerate(self.threads.engaged):
             if i < 0:
                 continue
-            rel = relative_pose(Tb, _body_pose(self.data, self.part_bodies[i]))
-            target = self.spec.contacts[j].pose
-            if within_assembly_tolerance(self.spec, rel, target, self.spec.parts[i].symmetry):
+            rel = Tb_inv @ _body_pose(self.data, self.part_bodies[i])
+            target = spec.contacts[j].pose
+            if np.any(np.abs(rel[:3, 3] - target[:3, 3]) > tol_pos):
+                continue
+            S = self._sym_stack.get(int(i))
+            if S is None:
+                S = self._sym_stack[int(i)] = np.stack(list(_symmetric_rotations(spec.parts[i].symmetry)))
+            cos = np.sum((rel[:3, :3] @ S) * target[:3, :3], axis=1).min(axis=1).max()
+            if cos >= spec.tolerance.cos:
                 out[int(i)] = j
         return out
 
@@ -338,16 +403,17 @@ class AssemblySim:
     def get_state(self) -> np.ndarray:
         """Flat ``float64`` vector of the full simulator state: MuJoCo's integration state
         (time, qpos, qvel, act, warm start, ctrl, applied forces, equality activations), the
-        thread engagement table and the controller's target (pos 3, rot 9, grip 1)."""
+        thread engagement table, the threads' friction / disarm table and the controller's
+        target (pos 3, rot 9, grip 1)."""
         n = mujoco.mj_stateSize(self.model, self._STATE_SPEC)
         s = np.empty(n)
         mujoco.mj_getState(self.model, self.data, s, self._STATE_SPEC)
         ctrl = np.concatenate([self.target_pos, self.target_mat.ravel(), [float(self.grip_closed)]])
-        return np.concatenate([s, self.threads.as_array(), ctrl])
+        return np.concatenate([s, self.threads.as_array(), self.threads.extra_array(self.data), ctrl])
 
     @property
     def state_size(self) -> int:
-        return mujoco.mj_stateSize(self.model, self._STATE_SPEC) + len(self.threads.holes) * 8 + 13
+        return mujoco.mj_stateSize(self.model, self._STATE_SPEC) + len(self.threads.holes) * (8 + Threads.EXTRA) + 13
 
     def set_state(self, state: np.ndarray) -> None:
         """Restore a vector from :meth:`get_state` (same model); raises on a wrong size."""
@@ -360,10 +426,14 @@ class AssemblySim:
         n = mujoco.mj_stateSize(self.model, self._STATE_SPEC)
         mujoco.mj_setState(self.model, self.data, state[:n], self._STATE_SPEC)
         c = len(self.threads.holes) * 8
+        e = len(self.threads.holes) * Threads.EXTRA
         self.threads.load_array(self.data, state[n:n + c])
-        t = state[n + c:]
+        self.threads.load_extra(self.data, state[n + c:n + c + e])
+        t = state[n + c + e:]
         self.target_pos, self.target_mat = t[:3].copy(), t[3:12].reshape(3, 3).copy()
         self.grip_closed = bool(t[12] > 0.5)
+        self._clear_warnings()
         mujoco.mj_forward(self.model, self.data)
         self._sync_observables()
         self.unstable = False
+        self.released = []

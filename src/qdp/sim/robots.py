@@ -23,6 +23,10 @@ PART_BIT = 2
 PEG_BIT = 4
 WORLD_BIT = 8
 FOOT_BIT = 16
+ENGAGED_BIT = 32
+"""An engaged leg's body geoms take this contact type instead of PART_BIT (qdp.sim.thread):
+they keep touching other legs, the robot and the world but not the tabletop they are welded
+to, whose contacts with them would only fight the weld."""
 
 
 @dataclass(frozen=True)
