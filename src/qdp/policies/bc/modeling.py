@@ -13,7 +13,8 @@ from torch import nn
 
 from qdp.models import Normalizer, PointNet
 from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel
-from qdp.policies.qdp.config import TrainConfig
+from qdp.common.checks import Checker
+from qdp.policies.qdp.config import TrainConfig, check_chunk
 from qdp.policies.qdp.states import EE_DIM
 
 ACTION_DIM = 10
@@ -31,6 +32,17 @@ class BcConfig:
     horizon: int = 16
     n_obs_steps: int = 2
     n_action_steps: int = 8
+
+    def __post_init__(self):
+        with Checker(self) as c:
+            c.integer("n_points", 1)
+            c.flag("table")
+            c.sizes("pointnet_dims")
+            c.integer("point_feat", 1)
+            c.sizes("state_dims", min_length=0)
+            c.sizes("head_dims", min_length=0)
+            c.number("dropout", 0.0, 1.0, hi_open=True)
+            check_chunk(c)
 
 
 BC_PRESETS = {

@@ -16,7 +16,8 @@ from torch import nn
 from qdp.models import ConditionalUnet1D, Normalizer, PointNet
 from qdp.models.diffusion import ddim_sample_unet, make_schedulers
 from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel
-from qdp.policies.qdp.config import TrainConfig
+from qdp.common.checks import Checker
+from qdp.policies.qdp.config import TrainConfig, check_chunk, check_unet
 from qdp.policies.qdp.states import EE_DIM
 
 ACTION_DIM = 10
@@ -38,6 +39,18 @@ class Dp3Config:
     n_action_steps: int = 8
     train_steps: int = 100
     inference_steps: int = 10
+
+    def __post_init__(self):
+        with Checker(self) as c:
+            c.integer("n_points", 1)
+            c.flag("table")
+            c.sizes("encoder_dims")
+            c.integer("point_feat", 1)
+            c.sizes("state_dims")
+            check_chunk(c)
+            check_unet(c)
+            if c.integer("train_steps", 1):
+                c.integer("inference_steps", 1, self.train_steps)
 
 
 DP3_PRESETS = {

@@ -12,6 +12,47 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
+from qdp.common.checks import Checker
+from qdp.models.diffusion import SPACINGS
+from qdp.policies.qdp.states import ROT_DIMS
+
+POOLS = ("max", "maxmean")
+"""PointNet pooling of the encoder (:class:`qdp.models.PointNet`)."""
+FRAMES = ("world", "ee")
+"""Frames the encoder regresses in."""
+ROTATIONS = tuple(ROT_DIMS)
+"""Rotation forms of the queried part (:mod:`qdp.policies.qdp.states`)."""
+DEVICES = ("auto", "cpu", "cuda", "mps")
+"""Devices of the training loop, besides ``cuda:<N>`` (the N-th GPU)."""
+
+
+def check_chunk(c: Checker) -> None:
+    """``horizon``, ``n_obs_steps``, ``n_action_steps`` of an action-chunk config: the executed
+    actions start at the last observed step and stay inside the chunk."""
+    cfg = c.cfg
+    if c.integer("horizon", 1) and c.integer("n_obs_steps", 1, cfg.horizon):
+        c.integer("n_action_steps", 1, cfg.horizon - cfg.n_obs_steps + 1)
+
+
+def check_unet(c: Checker) -> None:
+    """``down_dims``, ``step_embed_dim``, ``kernel_size``, ``n_groups`` of a
+    :class:`~qdp.models.ConditionalUnet1D` over chunks of ``horizon`` steps."""
+    cfg = c.cfg
+    if c.sizes("down_dims") and c.ok("horizon"):
+        levels = 2 ** (len(cfg.down_dims) - 1)
+        c.require("horizon", cfg.horizon % levels == 0,
+                  f"{cfg.horizon} must be divisible by {levels} = 2 ** (len(down_dims) - 1) (the U-Net halves it at "
+                  f"every level but the last)")
+    if c.integer("step_embed_dim", 4):
+        c.require("step_embed_dim", cfg.step_embed_dim % 2 == 0,
+                  f"must be even (sinusoidal features come in sin/cos pairs), got {cfg.step_embed_dim}")
+    if c.integer("kernel_size", 1):
+        c.require("kernel_size", cfg.kernel_size % 2 == 1,
+                  f"must be odd (length-preserving convolutions), got {cfg.kernel_size}")
+    if c.integer("n_groups", 1) and c.ok("down_dims"):
+        c.require("n_groups", all(d % cfg.n_groups == 0 for d in cfg.down_dims),
+                  f"{cfg.n_groups} must divide every width in down_dims {tuple(cfg.down_dims)} (GroupNorm)")
+
 
 @dataclass
 class EncoderConfig:
@@ -55,6 +96,29 @@ class EncoderConfig:
     beta: float = 0.5
     gamma: float = 1.0
     screw_cap: int = 50
+
+    def __post_init__(self):
+        with Checker(self) as c:
+            c.integer("n_points", 1)
+            c.flag("table", "query", "refine")
+            c.sizes("pointnet_dims")
+            c.integer("point_feat", 1)
+            c.one_of("pool", POOLS)
+            c.integer("embed_dim", 1)
+            c.integer("ee_dim", 1)
+            c.sizes("fusion_dims", min_length=0)
+            c.number("dropout", 0.0, 1.0, hi_open=True)
+            c.one_of("rotation", ROTATIONS)
+            c.one_of("frame", FRAMES)
+            c.integer("refine_points", 1)
+            c.sizes("refine_dims")
+            c.integer("refine_feat", 1)
+            c.number("refine_scale", 0.0, lo_open=True)
+            c.number("refine_center_noise", 0.0)
+            if c.number("alpha", 0.0) & c.number("beta", 0.0) & c.number("gamma", 0.0):
+                c.require("alpha", self.alpha + self.beta + self.gamma > 0,
+                          "(and beta, gamma) are all 0: the loss would be 0")
+            c.integer("screw_cap", 1, optional=True)
 
 
 @dataclass
@@ -100,6 +164,22 @@ class DecoderConfig:
     held_offset_max: float = 0.012
     held_offset_prob: float = 0.5
 
+    def __post_init__(self):
+        with Checker(self) as c:
+            check_chunk(c)
+            check_unet(c)
+            if c.integer("train_steps", 1):
+                c.integer("inference_steps", 1, self.train_steps)
+            c.one_of("timestep_spacing", SPACINGS)
+            c.one_of("rotation", ROTATIONS)
+            c.flag("relative")
+            c.number("cond_noise_pos", 0.0)
+            c.number("cond_noise_rot", 0.0)
+            c.integer("screw_cap", 1, optional=True)
+            c.numbers("held_offset_std", length=2, lo=0.0)
+            c.number("held_offset_max", 0.0)
+            c.number("held_offset_prob", 0.0, 1.0)
+
 
 @dataclass
 class TrainConfig:
@@ -122,6 +202,23 @@ class TrainConfig:
     val_ratio: float = 0.05
     threads: int | None = None
 
+    def __post_init__(self):
+        with Checker(self) as c:
+            for name in ("steps", "batch_size", "val_every", "val_batches", "checkpoint_every", "log_every"):
+                c.integer(name, 1)
+            c.number("lr", 0.0, lo_open=True)
+            c.number("weight_decay", 0.0)
+            c.integer("warmup_steps", 0)
+            c.flag("ema")
+            c.number("ema_power", 0.0, lo_open=True)
+            c.integer("seed", 0)
+            d = self.device
+            c.require("device", isinstance(d, str) and (d in DEVICES or (d.startswith("cuda:") and d[5:].isdigit())),
+                      f"{d!r} is not one of {list(DEVICES)} or cuda:<N>")
+            c.integer("num_workers", 0)
+            c.number("val_ratio", 0.0, 1.0, hi_open=True)
+            c.integer("threads", 1, optional=True)
+
 
 @dataclass
 class Preset:
@@ -133,6 +230,24 @@ class Preset:
     """Per-skill optimiser steps overriding ``decoder_train.steps`` (the precision skills)."""
     decoder_skill: dict = field(default_factory=dict)
     """Per-skill ``DecoderConfig`` fields overriding ``decoder`` (``{"insert": {...}}``)."""
+
+    def __post_init__(self):
+        from qdp.assembly.skills import Skill
+
+        skills = [s.name.lower() for s in Skill]
+        known = {f.name for f in fields(DecoderConfig)}
+        with Checker(self) as c:
+            for name in ("decoder_steps", "decoder_skill"):
+                bad = sorted(set(getattr(self, name)) - set(skills))
+                c.require(name, not bad, f"has unknown skills {bad}; choose among {skills}")
+            for sk, n in self.decoder_steps.items():
+                c.require("decoder_steps", isinstance(n, int) and not isinstance(n, bool) and n >= 1,
+                          f"{sk!r}: must be an integer >= 1, got {n!r}")
+            for sk, kw in self.decoder_skill.items():
+                bad = sorted(set(kw) - known)
+                c.require("decoder_skill", not bad, f"{sk!r}: DecoderConfig has no fields {bad}")
+        for sk in self.decoder_skill:
+            self.decoder_for(sk)  # the overridden DecoderConfig checks its own fields
 
     def decoder_for(self, skill: str) -> DecoderConfig:
         from dataclasses import replace
