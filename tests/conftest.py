@@ -30,6 +30,12 @@ SMALL_STORE_CFG = _small_cfg()
 
 
 @pytest.fixture(scope="session")
+def small_store_cfg():
+    """The collection configuration of :func:`small_store` (test modules cannot import conftest)."""
+    return SMALL_STORE_CFG
+
+
+@pytest.fixture(scope="session")
 def small_store(tmp_path_factory):
     """Two scripted one_leg demonstrations (Low randomness) in a fresh store."""
     from qdp.data.collect import collect

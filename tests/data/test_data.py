@@ -16,7 +16,6 @@ from qdp.data.replay import replay_episode
 from qdp.data.sampler import SequenceSampler, load_or_compute_stats, split_episodes, stats_path, window_indices
 from qdp.data.store import DemoStore, DemoWriter, StoreError
 
-from conftest import SMALL_STORE_CFG as CFG
 
 
 def _snapshot(path):
@@ -51,13 +50,13 @@ def test_stored_states_replay_the_recorded_poses(small_store, tmp_path):
     assert len(frames) == report["steps"]
 
 
-def test_rerunning_a_finished_collection_adds_nothing_and_resuming_continues(small_store, tmp_path):
+def test_rerunning_a_finished_collection_adds_nothing_and_resuming_continues(small_store_cfg, small_store, tmp_path):
     path = tmp_path / "copy.zarr"
     shutil.copytree(small_store, path)
     before = _snapshot(path)
-    collect(CFG, path, progress=False)
+    collect(small_store_cfg, path, progress=False)
     assert DemoStore(path).n_episodes == 2
-    collect(CollectConfig(**{**CFG.__dict__, "episodes": 3}), path, progress=False)
+    collect(CollectConfig(**{**small_store_cfg.__dict__, "episodes": 3}), path, progress=False)
     s = DemoStore(path, check_chunks=True)
     assert s.n_episodes == 3 and len(set(s.episode_array("seed").tolist())) == 3
     # committed episodes are untouched
@@ -101,7 +100,7 @@ def test_kill_with_sigkill_then_resume_loses_nothing_committed(tmp_path):
         assert s.root[f"data/{k}"].shape[0] == s.n_steps
 
 
-def test_store_of_another_schema_version_is_refused_and_left_alone(small_store, tmp_path):
+def test_store_of_another_schema_version_is_refused_and_left_alone(small_store_cfg, small_store, tmp_path):
     path = tmp_path / "old.zarr"
     shutil.copytree(small_store, path)
     meta = json.loads((path / "zarr.json").read_text())
@@ -111,20 +110,20 @@ def test_store_of_another_schema_version_is_refused_and_left_alone(small_store, 
     with pytest.raises(StoreError, match="schema version 0"):
         DemoStore(path)
     with pytest.raises(StoreError, match="schema version"):
-        collect(CollectConfig(**{**CFG.__dict__, "episodes": 3}), path, progress=False)
+        collect(CollectConfig(**{**small_store_cfg.__dict__, "episodes": 3}), path, progress=False)
     assert _snapshot(path) == before
 
 
-def test_a_store_for_other_furniture_is_refused(small_store, tmp_path):
+def test_a_store_for_other_furniture_is_refused(small_store_cfg, small_store, tmp_path):
     path = tmp_path / "mismatch.zarr"
     shutil.copytree(small_store, path)
     before = _snapshot(path)
     with pytest.raises(StoreError, match="furniture"):
-        collect(CollectConfig(**{**CFG.__dict__, "furniture": "square_table"}), path, progress=False)
+        collect(CollectConfig(**{**small_store_cfg.__dict__, "furniture": "square_table"}), path, progress=False)
     assert _snapshot(path) == before
 
 
-def test_malformed_stores_give_clear_errors_and_are_never_written(small_store, tmp_path):
+def test_malformed_stores_give_clear_errors_and_are_never_written(small_store_cfg, small_store, tmp_path):
     missing = tmp_path / "missing.zarr"
     shutil.copytree(small_store, missing)
     shutil.rmtree(missing / "data" / "action")
@@ -132,7 +131,7 @@ def test_malformed_stores_give_clear_errors_and_are_never_written(small_store, t
     with pytest.raises(StoreError, match="data/action.*missing"):
         DemoStore(missing)
     with pytest.raises(StoreError, match="missing"):
-        collect(CollectConfig(**{**CFG.__dict__, "episodes": 3}), missing, progress=False)
+        collect(CollectConfig(**{**small_store_cfg.__dict__, "episodes": 3}), missing, progress=False)
     assert _snapshot(missing) == before
 
     truncated = tmp_path / "truncated.zarr"

@@ -17,7 +17,7 @@ from qdp.policies.qdp.states import leg_swing, part_rotation
 from qdp.training.checkpoint import CheckpointError
 
 TINY = get_preset("tiny")
-REFERENCE = Path(__file__).parent / "data" / "qdp_reference.json"
+REFERENCE = Path(__file__).resolve().parents[1] / "data" / "qdp_reference.json"
 
 
 # ------------------------------------------------------------------------ blocks

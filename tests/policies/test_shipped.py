@@ -8,7 +8,7 @@ import numpy as np
 
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
 
-ROOT = Path(__file__).resolve().parents[1] / "checkpoints" / "qdp_cpu_square_table"
+ROOT = Path(__file__).resolve().parents[2] / "checkpoints" / "qdp_cpu_square_table"
 SKILLS = ("stabilize", "grasp", "insert", "screw")
 
 

@@ -11,7 +11,7 @@ from qdp.assembly.furniture import get_furniture
 from qdp.planner.loop import PlannerConfig, VlmPlanner
 from qdp.planner.vlm import OfflineReasoner
 
-SHIPPED = Path(__file__).resolve().parents[1] / DEFAULT_CHECKPOINTS
+SHIPPED = Path(__file__).resolve().parents[2] / DEFAULT_CHECKPOINTS
 
 
 def _agent(spec, low, **cfg):
