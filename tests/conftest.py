@@ -44,3 +44,19 @@ def small_store(tmp_path_factory):
     summary = collect(SMALL_STORE_CFG, path, progress=False)
     assert summary["episodes_in_store"] == 2
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_policy(small_store, tmp_path_factory):
+    """Encoder and four decoders of the tiny preset, two optimiser steps each: ``(root, results)``."""
+    from qdp.policies.qdp.config import get_preset
+    from qdp.policies.qdp.train import train_decoder, train_encoder
+
+    tiny = get_preset("tiny")
+    root = tmp_path_factory.mktemp("policy")
+    results = {"encoder": train_encoder(small_store, root / "encoder", tiny.encoder, tiny.encoder_train,
+                                        progress=False)}
+    for s in ("stabilize", "grasp", "insert", "screw"):
+        results[s] = train_decoder(small_store, s, root / f"decoder_{s}", tiny.decoder, tiny.decoder_train,
+                                   progress=False)
+    return root, results

@@ -1,156 +1,19 @@
-"""QDP's low level: models, the training loop, checkpoints and the skill runtime in the simulator."""
+"""QDP's models: saving and loading, reference outputs, the ablations, sampling, augmentation, tracing."""
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from qdp.assembly.skills import NO_CONTACT, Query, Skill
-from qdp.models import EMA, ConditionalUnet1D, Normalizer, PointNet
+from qdp.models import Normalizer
 from qdp.policies.qdp.config import get_preset, override
 from qdp.policies.qdp.io import load_model
-from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig, load_qdp
-from qdp.policies.qdp.states import leg_swing, part_rotation
-from qdp.training.checkpoint import CheckpointError
+from qdp.policies.qdp.runtime import QdpPolicy, load_qdp
 
 TINY = get_preset("tiny")
 REFERENCE = Path(__file__).resolve().parents[1] / "data" / "qdp_reference.json"
-
-
-# ------------------------------------------------------------------------ blocks
-def test_pointnet_is_invariant_to_point_order_and_gives_the_feature_size():
-    torch.manual_seed(0)
-    net = PointNet(3, (16, 32), 24).eval()
-    x = torch.randn(2, 50, 3)
-    y = net(x)
-    assert y.shape == (2, 24)
-    assert torch.allclose(net(x[:, torch.randperm(50)]), y, atol=1e-6)
-
-
-def test_unet_keeps_the_chunk_shape_and_uses_the_condition():
-    torch.manual_seed(0)
-    net = ConditionalUnet1D(10, 12, 16, (16, 32, 64), n_groups=4).eval()
-    x, c = torch.randn(3, 16, 10), torch.randn(3, 12)
-    y = net(x, torch.tensor([1, 5, 9]), c)
-    assert y.shape == x.shape
-    assert not torch.allclose(net(x, torch.tensor([1, 5, 9]), c + 1.0), y)
-    with pytest.raises(ValueError, match="divisible"):
-        net(torch.randn(1, 10, 10), 0, torch.randn(1, 12))
-    with pytest.raises(ValueError, match="global_cond"):
-        net(x, 0, torch.randn(3, 5))
-
-
-def test_inference_convolution_matches_pytorchs_and_training_keeps_autograd():
-    from qdp.models.unet1d import Conv1d
-
-    torch.manual_seed(0)
-    for k, B in ((5, 1), (5, 3), (1, 2)):
-        conv = Conv1d(12, 20, k, padding=k // 2)
-        ref = torch.nn.Conv1d(12, 20, k, padding=k // 2)
-        ref.load_state_dict(conv.state_dict())
-        x = torch.randn(B, 12, 8)
-        with torch.no_grad():
-            y = conv(x)
-            assert y.shape == (B, 20, 8) and torch.allclose(y, ref(x), atol=1e-5)
-    y = conv(torch.randn(2, 12, 8, requires_grad=True))
-    y.sum().backward()
-    assert conv.weight.grad is not None
-
-
-def test_precomputed_films_give_the_per_block_output_and_sampling_uses_them():
-    from qdp.models.diffusion import ddim_sample, ddim_sample_unet, make_schedulers
-
-    torch.manual_seed(0)
-    net = ConditionalUnet1D(10, 12, 16, (16, 32, 64), n_groups=4).eval()
-    x, c, ts = torch.randn(3, 16, 10), torch.randn(3, 12), torch.tensor([90, 41, 3])
-    with torch.no_grad():
-        films = net.films(ts, c)
-        assert films.shape[:2] == (3, 3)
-        for k, t in enumerate(ts):
-            assert torch.allclose(net(x, t, c), net(x, films=films[k]), atol=1e-5)
-        _, ddim = make_schedulers()
-        a = ddim_sample_unet(net, c, (3, 16, 10), ddim, 4, c, torch.Generator().manual_seed(1))
-        b = ddim_sample(lambda y, t: net(y, t, c), (3, 16, 10), ddim, 4, c, torch.Generator().manual_seed(1))
-        assert torch.allclose(a, b, atol=1e-5)
-    with pytest.raises(ValueError, match="films must be"):
-        net(x, films=films[0][:, :5])
-    with pytest.raises(ValueError, match="timestep or precomputed films"):
-        net(x)
-
-
-def test_normalizer_round_trip_and_constant_features():
-    x = np.array([[0.0, 5.0, 1.0], [2.0, 5.0, 3.0]])
-    n = Normalizer.fit(x)
-    t = torch.tensor(x, dtype=torch.float32)
-    y = n.normalize(t)
-    assert torch.allclose(y[:, 0], torch.tensor([-1.0, 1.0])) and torch.all(y[:, 1] == 0)
-    assert torch.allclose(n.unnormalize(y), t, atol=1e-6)
-    assert torch.allclose(Normalizer.from_state_dict(n.state_dict()).normalize(t), y)
-    with pytest.raises(ValueError, match="size 3"):
-        n.normalize(torch.zeros(2, 4))
-
-
-def test_ema_warms_up_then_averages():
-    m = torch.nn.Linear(2, 1)
-    e = EMA(m)
-    assert e.decay() == 0.0  # first update copies the weights
-    e.step = 10_000
-    assert 0.99 < e.decay() <= 0.9999
-
-
-def test_rotation_invariant_form_ignores_turns_about_the_part_axis():
-    from qdp.assembly.furniture import get_furniture
-    from qdp.assembly.transforms import axis_angle_to_quat, mat_to_quat, quat_to_mat
-
-    spec = get_furniture("square_table")
-    leg, top = spec.part_id("leg1"), spec.part_id(spec.base)
-    tilt = axis_angle_to_quat(np.array([1.0, 0, 0]), 0.2)
-    R0 = quat_to_mat(tilt)
-    twist = quat_to_mat(axis_angle_to_quat(np.array([0, 1.0, 0]), 0.7))  # about the part's own y axis
-    a = part_rotation(spec, np.array(leg), mat_to_quat(R0))
-    b = part_rotation(spec, np.array(leg), mat_to_quat(R0 @ twist))
-    assert np.allclose(a, b, atol=1e-9)
-    # a standing leg (y up) has zero swing; tilting it by 0.2 rad about x gives |swing| = 0.2
-    up = mat_to_quat(np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]))
-    assert np.allclose(part_rotation(spec, np.array(leg), up), 0.0, atol=1e-9)
-    assert np.isclose(np.linalg.norm(leg_swing(quat_to_mat(axis_angle_to_quat(np.array([1.0, 0, 0]), 0.2)
-                                                           ) @ quat_to_mat(up))), 0.2)
-    # the tabletop: a quarter turn in the table plane looks the same, an eighth does not
-    yaw = lambda t: mat_to_quat(quat_to_mat(axis_angle_to_quat(np.array([0, 0, 1.0]), t)) @ quat_to_mat(up))
-    f = lambda t: part_rotation(spec, np.array(top), yaw(t))
-    assert np.allclose(f(0.3), f(0.3 + np.pi / 2), atol=1e-9)
-    assert not np.allclose(f(0.3), f(0.3 + np.pi / 4), atol=1e-3)
-
-
-# ----------------------------------------------------------------- training
-@pytest.fixture(scope="module")
-def tiny_policy(small_store, tmp_path_factory):
-    """Encoder and four decoders of the tiny preset, two optimiser steps each."""
-    from qdp.policies.qdp.train import train_decoder, train_encoder
-
-    root = tmp_path_factory.mktemp("policy")
-    results = {"encoder": train_encoder(small_store, root / "encoder", TINY.encoder, TINY.encoder_train,
-                                        progress=False)}
-    for s in ("stabilize", "grasp", "insert", "screw"):
-        results[s] = train_decoder(small_store, s, root / f"decoder_{s}", TINY.decoder, TINY.decoder_train,
-                                   progress=False)
-    return root, results
-
-
-def test_two_step_training_writes_metrics_checkpoints_and_an_exported_model(tiny_policy):
-    root, results = tiny_policy
-    for name, res in results.items():
-        run = root / ("encoder" if name == "encoder" else f"decoder_{name}")
-        assert res.steps == 2 and np.isfinite(res.final_train["loss"]) and "loss" in res.final_val
-        lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-        assert {x["split"] for x in lines} == {"train", "val"}
-        assert (run / "checkpoints" / "latest.txt").read_text() == "step_0000002"
-        for f in ("model.safetensors", "ema.safetensors", "optim.safetensors", "meta.json"):
-            assert (run / "checkpoints" / "step_0000002" / f).is_file()
-        assert (run / "model" / "model.safetensors").is_file()
 
 
 def test_save_load_round_trip_reproduces_outputs_exactly(tiny_policy):
@@ -198,115 +61,6 @@ def test_outputs_match_the_stored_reference():
         assert np.allclose(out[k], ref[k], rtol=1e-4, atol=1e-5), k
 
 
-def test_resume_continues_from_the_latest_checkpoint_and_refuses_another_config(small_store, tmp_path):
-    from qdp.policies.qdp.train import train_decoder
-
-    run = tmp_path / "dec"
-    tc = override(TINY.decoder_train, steps=2, checkpoint_every=1)
-    train_decoder(small_store, "grasp", run, TINY.decoder, tc, progress=False)
-    res = train_decoder(small_store, "grasp", run, TINY.decoder, override(tc, steps=4), progress=False)
-    assert res.resumed_from == 2 and res.steps == 4
-    assert (run / "checkpoints" / "latest.txt").read_text() == "step_0000004"
-    with pytest.raises(CheckpointError, match="another configuration"):
-        train_decoder(small_store, "grasp", run, TINY.decoder, override(tc, lr=0.5, steps=5), progress=False)
-
-
-# --------------------------------------------------------------- bad input
-def test_bad_checkpoints_give_clear_errors(tiny_policy, tmp_path):
-    root, _ = tiny_policy
-    with pytest.raises(CheckpointError, match="expected a 'qdp-decoder'"):
-        load_model(root / "encoder", kind="qdp-decoder")
-    with pytest.raises(CheckpointError, match="no meta.json"):
-        load_model(tmp_path)
-    bad = tmp_path / "trunc"
-    shutil.copytree(root / "decoder_insert" / "model", bad)
-    data = (bad / "model.safetensors").read_bytes()
-    (bad / "model.safetensors").write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="corrupt or truncated"):
-        load_model(bad)
-    shutil.rmtree(bad)
-    shutil.copytree(root / "decoder_insert" / "model", bad)
-    meta = json.loads((bad / "meta.json").read_text())
-    (bad / "meta.json").write_text(json.dumps({**meta, "schema_version": 99}))
-    with pytest.raises(CheckpointError, match="schema 99"):
-        load_model(bad)
-    (bad / "meta.json").write_text(json.dumps({**meta, "config": {**meta["config"], "down_dims": [8, 16]}}))
-    with pytest.raises(CheckpointError, match="does not match"):
-        load_model(bad)
-    (bad / "meta.json").write_text("{not json")
-    with pytest.raises(CheckpointError, match="corrupt"):
-        load_model(bad)
-
-
-def test_bad_queries_and_observations_are_refused(tiny_policy, one_leg_env):
-    root, _ = tiny_policy
-    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
-    pol = load_qdp("one_leg", dec, root / "encoder")
-    obs, _ = one_leg_env.reset(seed=0)
-    with pytest.raises(ValueError, match="part 7 does not exist"):
-        pol.act(obs, Query(Skill.GRASP, 7, NO_CONTACT))
-    with pytest.raises(ValueError, match="contact 9 does not exist"):
-        pol.act(obs, Query(Skill.INSERT, 1, 9))
-    with pytest.raises(ValueError, match="wrong shape"):
-        pol.act({**obs, "parts": obs["parts"][:1]}, Query(Skill.GRASP, 1, NO_CONTACT))
-    with pytest.raises(ValueError, match="lacks"):
-        pol.act({"robot": obs["robot"]}, Query(Skill.GRASP, 1, NO_CONTACT))
-    with pytest.raises(ValueError, match="inference_steps must be between 1 and"):
-        load_qdp("one_leg", dec, root / "encoder", inference_steps=0)
-    only_grasp = load_qdp("one_leg", {"grasp": dec["grasp"]}, root / "encoder")
-    with pytest.raises(ValueError, match="no decoder for skill insert"):
-        only_grasp.act(obs, Query(Skill.INSERT, 1, 0))
-
-
-# ------------------------------------------------------------------ runtime
-def test_runtime_executes_chunks_of_eight_and_times_out(tiny_policy, one_leg_env):
-    root, _ = tiny_policy
-    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
-    term = TerminalConfig(timeouts={Skill.STABILIZE: 10, Skill.GRASP: 10, Skill.INSERT: 10, Skill.SCREW: 10})
-    pol = load_qdp("one_leg", dec, root / "encoder", terminal=term)
-    calls = []
-    d = pol.decoders[Skill.STABILIZE]
-    orig = d.sample
-    d.sample = lambda *a, **k: calls.append(1) or orig(*a, **k)
-    obs, _ = one_leg_env.reset(seed=0)
-    q = Query(Skill.STABILIZE, one_leg_env.furniture.part_id(one_leg_env.furniture.base), NO_CONTACT)
-    steps = 0
-    while not pol.done(obs, q):
-        a = pol.act(obs, q)
-        assert a.shape == (10,) and np.all(np.isfinite(a))
-        obs, *_ = one_leg_env.step(a)
-        steps += 1
-    assert steps == 10 and len(calls) == 2  # chunks at steps 0 and 8; the time-out ends the skill
-
-
-def test_terminal_check_on_true_states_agrees_with_the_expert(tiny_policy, one_leg_env):
-    """After each skill of the scripted expert, QDP-A's terminal check of that skill says done."""
-    from qdp.expert.policy import ExpertPolicy, task_queries
-
-    root, _ = tiny_policy
-    spec = one_leg_env.furniture
-    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
-    pol = load_qdp("one_leg", dec, None)
-    obs, _ = one_leg_env.reset(seed=1)
-    hole = 0
-    queries = task_queries(spec, [(spec.part_id(spec.targets[0]), hole)])
-    expert = ExpertPolicy(spec, seed=1)
-    for q in queries:
-        assert not pol.done(obs, q)
-        pol.act(obs, q)  # QDP-A sees the state at the skill's start
-        if q.skill == Skill.SCREW:  # an inserted, unscrewed leg is not judged screwed
-            pol.slots[0].last = pol.estimate([obs], [q])[0]
-            assert not pol.done(obs, q)
-        for _ in range(600):
-            if expert.done(obs, q):
-                break
-            obs, *_ = one_leg_env.step(expert.act(obs, q))
-        assert expert.done(obs, q)
-        pol.estimate([obs], [q])
-        pol.slots[0].last = pol.estimate([obs], [q])[0]
-        assert pol.done(obs, q), q
-
-
 def test_without_query_the_encoder_estimates_every_part_and_reads_out_the_queried_one(small_store, tmp_path):
     from qdp.policies.qdp.train import train_encoder
 
@@ -344,43 +98,6 @@ def test_refinement_stage_trains_and_corrects_around_the_coarse_estimate(small_s
     assert out["part_pos"].shape == (2, 3) and out["part_rot"].shape == (2, enc.rot_dim)
 
 
-def test_insert_keeps_the_leg_until_it_is_estimated_at_the_hole(tiny_policy, one_leg_env):
-    """The insert decoder cannot see whether the thread caught: an open-gripper action is held
-    closed while the leg is away from the hole, and passed through once it is there."""
-    from collections import deque
-
-    from qdp.expert.policy import ExpertPolicy, task_queries
-    from qdp.policies.qdp.runtime import TerminalConfig
-
-    root, _ = tiny_policy
-    spec = one_leg_env.furniture
-    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
-    obs, _ = one_leg_env.reset(seed=2)
-    leg, hole = spec.part_id(spec.targets[0]), 1
-    stab, grasp, insert, _ = task_queries(spec, [(leg, hole)])
-    expert = ExpertPolicy(spec, seed=2)
-    for q in (stab, grasp):
-        for _ in range(300):
-            if expert.done(obs, q):
-                break
-            obs, *_ = one_leg_env.step(expert.act(obs, q))
-    at_hole = {**obs, "contacts": obs["contacts"].copy()}
-    at_hole["contacts"][hole, :3] = obs["parts"][leg, :3] - [0.0, 0.0, 0.05]
-    open_action = np.concatenate([obs["robot"]["ee_pos"], [1, 0, 0, 0, -1, 0], [-1.0]])
-
-    def grip(pol, o):
-        pol.act(o, insert)
-        pol.slots[0].queue = deque([open_action.copy()])
-        return pol.act(o, insert)[9]
-
-    held = load_qdp("one_leg", dec, None)
-    assert grip(held, obs) == 1.0  # 0.15 m above the table, far from the hole: keep it
-    assert grip(held, at_hole) == -1.0
-    free = load_qdp("one_leg", dec, None, terminal=TerminalConfig(hold_until_at_hole=False))
-    assert grip(free, obs) == -1.0
-
-
-# ----------------------------------------------------- sampling and augmentation
 def test_trailing_spacing_starts_from_the_last_training_step_and_bad_spacings_are_refused(tiny_policy):
     from qdp.models.diffusion import make_schedulers
 
@@ -441,79 +158,6 @@ def test_decoder_training_records_the_augmentation_and_refuses_bad_values(small_
     with pytest.raises(ValueError, match="held_offset_std"):
         train_decoder(small_store, "insert", tmp_path / "bad", override(TINY.decoder, held_offset_std=(-0.1, 0.0)),
                       TINY.decoder_train, progress=False)
-
-
-def test_a_run_of_an_older_version_resumes_when_new_fields_keep_their_defaults():
-    from dataclasses import asdict
-
-    from qdp.policies.qdp.config import DecoderConfig
-    from qdp.training.loop import with_new_defaults
-
-    now = json.loads(json.dumps(asdict(DecoderConfig())))
-    old = {k: v for k, v in now.items() if k not in ("held_offset_std", "timestep_spacing")}
-    assert with_new_defaults(old, DecoderConfig()) == now
-    changed = json.loads(json.dumps(asdict(override(DecoderConfig(), held_offset_std=(0.004, 0.003)))))
-    assert with_new_defaults(old, DecoderConfig()) != changed
-
-
-def test_the_runtime_refines_estimates_and_refuses_bad_settings(tiny_policy, one_leg_env):
-    from qdp.evaluation.harness import EvalConfig
-    from qdp.policies.qdp.refine import RefineConfig
-
-    root, _ = tiny_policy
-    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
-    plain = load_qdp("one_leg", dec, root / "encoder", seed=0)
-    refined = load_qdp("one_leg", dec, root / "encoder", seed=0, refine=RefineConfig())
-    obs, _ = one_leg_env.reset(seed=0)
-    q = Query(Skill.GRASP, one_leg_env.furniture.part_id("leg4"), NO_CONTACT)
-    a = refined.act(obs, q)
-    assert a.shape == (10,) and np.isfinite(a).all()
-    e_plain = plain.estimate([obs], [q])[0]
-    e_ref = refined.estimate([obs], [q])[0]
-    true = obs["parts"][q.part, :3]
-    # the tiny encoder is centimetres off; the fit either corrects it or leaves it alone
-    assert np.linalg.norm(e_ref["part_pos"] - true) <= np.linalg.norm(e_plain["part_pos"] - true) + 1e-6
-    with pytest.raises(ValueError, match="QDP-A"):
-        load_qdp("one_leg", dec, None, refine=RefineConfig())
-    with pytest.raises(TypeError, match="RefineConfig"):
-        load_qdp("one_leg", dec, root / "encoder", refine="icp")
-    with pytest.raises(ValueError, match="unknown pose_refine"):
-        EvalConfig(policy="qdp", pose_refine="sam")
-    with pytest.raises(ValueError, match="only for policy qdp"):
-        EvalConfig(policy="qdp-a", pose_refine="icp")
-
-
-def test_with_refined_estimates_the_leg_is_let_go_only_with_its_peg_over_the_hole(tiny_policy, one_leg_env):
-    """Refined estimates are precise enough to ask what the thread needs (the peg end within 2 mm
-    of the hole's axis), and the hold gives way after a while: a leg that caught just outside
-    that must not be held for ever."""
-    from collections import deque
-
-    from qdp.policies.qdp.refine import RefineConfig
-
-    root, _ = tiny_policy
-    dec = {s: root / f"decoder_{s}" for s in ("stabilize", "grasp", "insert", "screw")}
-    refined = load_qdp("one_leg", dec, root / "encoder", refine=RefineConfig(),
-                       terminal=TerminalConfig(hold_steps_refined=3))
-    plain = load_qdp("one_leg", dec, root / "encoder")
-    hole = np.array([0.55, 0.05, 0.031])
-
-    def est(dx, tilt=0.0):
-        return {"part_pos": hole + [dx, 0.0, 0.05], "part_rot": np.array([tilt, 0.0]), "contact_pos": hole}
-
-    assert refined._at_hole(est(0.0015)) and not refined._at_hole(est(0.003))
-    assert plain._at_hole(est(0.003))  # the encoder alone: the leg's origin within 6 mm
-    assert not refined._at_hole(est(0.0, tilt=0.05))  # tilted 3 degrees: the peg end 2.8 mm off
-    obs, _ = one_leg_env.reset(seed=2)
-    leg = one_leg_env.furniture.part_id("leg4")
-    insert = Query(Skill.INSERT, leg, 1)
-    open_action = np.concatenate([obs["robot"]["ee_pos"], [1, 0, 0, 0, -1, 0], [-1.0]])
-    refined.act(obs, insert)  # begins the query (a new query clears the queue)
-    grips = []
-    for _ in range(5):
-        refined.slots[0].queue = deque([open_action.copy(), open_action.copy()])
-        grips.append(refined.act(obs, insert)[9])  # the leg is on the table, far from the hole
-    assert grips == [1.0, 1.0, 1.0, -1.0, -1.0]
 
 
 def test_traced_decoders_sample_what_the_eager_ones_do(tiny_policy):
