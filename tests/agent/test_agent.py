@@ -18,6 +18,7 @@ def _agent(spec, low, **cfg):
     return HierarchicalAgent(VlmPlanner(spec, OfflineReasoner(), config=PlannerConfig()), low, AgentConfig(**cfg))
 
 
+@pytest.mark.slow
 def test_hierarchy_over_the_expert_assembles_one_leg(one_leg_env):
     spec = one_leg_env.furniture
     ep = _agent(spec, build_low_level("expert", spec)).run_episode(one_leg_env, seed=0)
@@ -40,6 +41,7 @@ def test_one_leg_planner_names_only_the_target_leg(one_leg_env):
     assert f"marked {legs[0].id}" in planner._system().text
 
 
+@pytest.mark.slow
 def test_hierarchy_runs_the_shipped_checkpoints_for_a_few_steps(one_leg_env):
     spec = one_leg_env.furniture
     low = build_low_level("qdp", spec, str(SHIPPED))
@@ -78,6 +80,7 @@ def test_low_level_errors_say_what_to_do(tmp_path):
         build_low_level("qdp", spec, None)
 
 
+@pytest.mark.slow
 def test_demo_writes_a_video_and_a_per_skill_summary(tmp_path):
     import imageio.v2 as imageio
 
@@ -108,6 +111,7 @@ def test_demo_cli_refuses_bad_arguments(capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_hierarchy_evaluation_resumes_and_refuses_another_config(tmp_path):
     from qdp.agent.evaluate import HierarchyEvalConfig, evaluate_hierarchy
 

@@ -41,6 +41,7 @@ def test_collected_store_holds_annotated_episodes(small_store):
     assert s.attrs["jitter"]["enabled"] and s.attrs["furniture"] == "one_leg"
 
 
+@pytest.mark.slow
 def test_stored_states_replay_the_recorded_poses(small_store, tmp_path):
     report = replay_episode(small_store, 1, out=tmp_path / "ep1.mp4", size=(72, 96))
     assert report["states_reproduce_poses"], report
@@ -50,6 +51,7 @@ def test_stored_states_replay_the_recorded_poses(small_store, tmp_path):
     assert len(frames) == report["steps"]
 
 
+@pytest.mark.slow
 def test_rerunning_a_finished_collection_adds_nothing_and_resuming_continues(small_store_cfg, small_store, tmp_path):
     path = tmp_path / "copy.zarr"
     shutil.copytree(small_store, path)
@@ -66,6 +68,7 @@ def test_rerunning_a_finished_collection_adds_nothing_and_resuming_continues(sma
     assert before  # (snapshot taken)
 
 
+@pytest.mark.slow
 def test_kill_with_sigkill_then_resume_loses_nothing_committed(tmp_path):
     path = tmp_path / "killed.zarr"
     cmd = [sys.executable, "-m", "qdp.cli.main", "collect", "--furniture", "one_leg", "--randomness", "low",

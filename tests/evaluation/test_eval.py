@@ -19,6 +19,7 @@ def expert_eval(tmp_path_factory):
     return out, evaluate(_cfg(), out, progress=False)
 
 
+@pytest.mark.slow
 def test_expert_rows_have_the_schema_and_chained_rates(expert_eval):
     out, res = expert_eval
     assert json.loads(out.read_text()) == res
@@ -35,6 +36,7 @@ def test_expert_rows_have_the_schema_and_chained_rates(expert_eval):
         assert all(o["cause"] is None for o in e["outcomes"] if o["success"])
 
 
+@pytest.mark.slow
 def test_interrupted_evaluation_resumes_without_rerunning_recorded_episodes(expert_eval, tmp_path):
     src, full = expert_eval
     out = tmp_path / "expert.json"
@@ -50,12 +52,14 @@ def test_interrupted_evaluation_resumes_without_rerunning_recorded_episodes(expe
     assert res["per_skill"] == full["per_skill"] and res["task_success"] == full["task_success"]
 
 
+@pytest.mark.slow
 def test_another_configuration_in_the_same_folder_is_refused(expert_eval):
     out, _ = expert_eval
     with pytest.raises(ValueError, match="another evaluation configuration"):
         evaluate(_cfg(randomness="med"), out, progress=False)
 
 
+@pytest.mark.slow
 def test_renaming_a_row_resumes_its_episodes(expert_eval, tmp_path):
     import shutil
 
@@ -76,6 +80,7 @@ def test_bad_configurations_are_refused():
         _cfg(breakdown="gravity")
 
 
+@pytest.mark.slow
 def test_order_breakdown_starts_with_three_legs_in_and_skips_stabilize(tmp_path):
     res = evaluate(_cfg(breakdown="order", rollouts=1, repetitions=1), tmp_path / "o.json", progress=False)
     assert res["skills"] == ["grasp", "insert", "screw"] and res["per_skill"]["stabilize"]["mean"] is None
@@ -83,6 +88,7 @@ def test_order_breakdown_starts_with_three_legs_in_and_skips_stabilize(tmp_path)
     assert [o["skill"] for o in ep["outcomes"]][0] == "grasp"
 
 
+@pytest.mark.slow
 def test_learned_policies_run_through_the_harness_with_diagnostics(small_store, tmp_path):
     """QDP (estimated states) and QDP-A rows from tiny models: results are JSON, failures carry a cause."""
     from qdp.policies.qdp.config import get_preset

@@ -246,6 +246,7 @@ def test_mismatched_calibration_is_refused(kw, msg):
         _frame(**kw)
 
 
+@pytest.mark.slow
 def test_pipeline_output_lies_on_surfaces_and_removes_the_table(env, scene):
     obs, frames = scene
     dense = SyntheticCloud(env.furniture, n_points=200000, gripper=False, seed=1).cloud(obs)
@@ -288,6 +289,7 @@ def test_pipeline_config_file_errors_are_clear(tmp_path):
         PipelineConfig.from_json(tmp_path / "missing.json")
 
 
+@pytest.mark.slow
 def test_rendered_cloud_source(env, scene):
     obs, _ = scene
     rc = RenderedCloud(env, n_points=1024)
@@ -308,6 +310,7 @@ def _cli(argv):
     return a.func(a)
 
 
+@pytest.mark.slow
 def test_cli_capture_preprocess_show(tmp_path, capsys):
     from PIL import Image
 

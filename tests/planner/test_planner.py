@@ -49,6 +49,7 @@ def _marks(env, tracker, obs):
 
 
 # ---------------------------------------------------------------- marks and ids
+@pytest.mark.slow
 def test_marks_on_a_rendered_scene_and_ids_survive_motion(env):
     obs, _ = env.reset(seed=0)
     tr = MarkTracker()
@@ -246,6 +247,7 @@ class _Server:
 REQ = VlmRequest("replan", [VlmMessage("system", "sys"), VlmMessage("user", "look", [b"\x89PNG fake"])])
 
 
+@pytest.mark.slow
 def test_openai_client_sends_images_and_retries_5xx_with_backoff():
     sleeps = []
     with _Server(["http500", "http503", "ok"]) as srv:
@@ -296,6 +298,7 @@ def test_record_then_replay_gives_the_same_answers(tmp_path):
 
 
 # ---------------------------------------------------------------- the loop and the evaluation
+@pytest.mark.slow
 def test_vlm_pc_replans_after_a_perturbation_and_history_matters(env, tmp_path):
     world = EpisodeWorld(env, seed=2, options=THREE_IN)
     pl = VlmPlanner(world.spec, OfflineReasoner(), config=PlannerConfig(history=3))

@@ -160,6 +160,7 @@ def test_decoder_training_records_the_augmentation_and_refuses_bad_values(small_
                       TINY.decoder_train, progress=False)
 
 
+@pytest.mark.slow
 def test_traced_decoders_sample_what_the_eager_ones_do(tiny_policy):
     """``QdpPolicy(jit=True)`` / ``qdp eval --jit``: the U-Net traced and frozen by TorchScript, one
     trace per batch size, gives the eager network's chunks up to float rounding."""

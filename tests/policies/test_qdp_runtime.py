@@ -47,6 +47,7 @@ def test_runtime_executes_chunks_of_eight_and_times_out(tiny_policy, one_leg_env
     assert steps == 10 and len(calls) == 2  # chunks at steps 0 and 8; the time-out ends the skill
 
 
+@pytest.mark.slow
 def test_terminal_check_on_true_states_agrees_with_the_expert(tiny_policy, one_leg_env):
     """After each skill of the scripted expert, QDP-A's terminal check of that skill says done."""
     from qdp.expert.policy import ExpertPolicy, task_queries
@@ -75,6 +76,7 @@ def test_terminal_check_on_true_states_agrees_with_the_expert(tiny_policy, one_l
         assert pol.done(obs, q), q
 
 
+@pytest.mark.slow
 def test_insert_keeps_the_leg_until_it_is_estimated_at_the_hole(tiny_policy, one_leg_env):
     """The insert decoder cannot see whether the thread caught: an open-gripper action is held
     closed while the leg is away from the hole, and passed through once it is there."""

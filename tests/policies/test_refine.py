@@ -47,6 +47,7 @@ def test_surface_grid_finds_the_nearest_surface_point_and_round_trips():
         SurfaceGrid.build(pts, normals=nrm[:10])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plane", [True, False])
 def test_icp_recovers_a_pose_from_millimetres_off_despite_clutter(plane):
     rng = np.random.default_rng(1)

@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
 
@@ -21,6 +22,7 @@ def test_manifest_matches_the_shipped_weights():
         assert "qdp train" in m["command"]
 
 
+@pytest.mark.slow
 def test_shipped_low_level_runs_a_stabilize_chunk_in_the_simulator(one_leg_env):
     from qdp.policies.qdp import load_qdp
 

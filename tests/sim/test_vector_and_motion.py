@@ -13,6 +13,7 @@ from qdp.sim.env import rot6d_action
 R_DOWN = np.diag([1.0, -1.0, -1.0])
 
 
+@pytest.mark.slow
 def test_environments_step_in_parallel_subprocesses():
     envs = make_vector_env(2, furniture="one_leg", randomness="low")
     try:
@@ -33,6 +34,7 @@ def test_vector_env_rejects_zero_workers():
         make_vector_env(0)
 
 
+@pytest.mark.slow
 def test_hardcoded_motion_grasps_inserts_and_screws_a_leg_until_assembled():
     from qdp.evaluation.demo import run_hardcoded_demo
 
@@ -43,6 +45,7 @@ def test_hardcoded_motion_grasps_inserts_and_screws_a_leg_until_assembled():
     assert not summary["sim_unstable"]
 
 
+@pytest.mark.slow
 def test_demo_command_runs_the_hierarchy_and_writes_a_video_and_a_summary(tmp_path):
     out = tmp_path / "demo"
     proc = subprocess.run(

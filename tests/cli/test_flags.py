@@ -1,0 +1,247 @@
+"""Every ``qdp`` flag that stands for a configuration field has that field's default, type and
+choices, so the command and the library cannot drift apart.
+
+Each row below names a sub-command's flag (its ``dest``), the config field it fills and how the
+flag's value maps onto the field. A flag whose default is ``None`` in ``qdp train`` means "the
+preset's" and is checked for type and choices only. Known drift in configs owned elsewhere is
+marked ``xfail`` with the owner and the change needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import math
+import typing
+from dataclasses import MISSING, fields
+from pathlib import Path
+
+import pytest
+
+from qdp.cli.main import build_parser
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _sub(parser: argparse.ArgumentParser, *path: str) -> argparse.ArgumentParser:
+    for name in path:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    return parser
+
+
+def _action(parser: argparse.ArgumentParser, dest: str) -> argparse.Action:
+    found = [a for a in parser._actions if a.dest == dest]
+    assert found, f"no flag with dest {dest!r} in {parser.prog}"
+    return found[0]
+
+
+def _default(cls, name: str):
+    f = next(f for f in fields(cls) if f.name == name)
+    return f.default_factory() if f.default is MISSING else f.default
+
+
+def _field_type(cls, name: str):
+    """The field's value type without ``None`` (``int | None`` -> int)."""
+    hints = typing.get_type_hints(cls)
+    t = hints[name]
+    args = [a for a in typing.get_args(t) if a is not type(None)]
+    return args[0] if args else t
+
+
+def _flag_type(action: argparse.Action):
+    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+        return bool
+    return action.type or str
+
+
+def _identity(v):
+    return v
+
+
+def _none_word(v):
+    return None if v == "none" else v
+
+
+# --------------------------------------------------------------------------- the table
+def _collect():
+    from qdp.data.collect import CollectConfig
+
+    return CollectConfig
+
+
+def _eval():
+    from qdp.evaluation.harness import EvalConfig
+
+    return EvalConfig
+
+
+def _hier():
+    from qdp.agent.evaluate import HierarchyEvalConfig
+
+    return HierarchyEvalConfig
+
+
+def _states():
+    from qdp.policies.qdp.onpolicy import StateCollectConfig
+
+    return StateCollectConfig
+
+
+RUNNER = "runner engineer (evaluation/harness.py EvalConfig, cli/eval.py)"
+STORE = "store engineer (data/collect.py CollectConfig)"
+
+# (sub-command, flag dest, config, field, flag value -> field value, xfail reason or None)
+ROWS = [
+    (("collect",), "furniture", _collect, "furniture", _identity, None),
+    (("collect",), "randomness", _collect, "randomness", _identity, None),
+    (("collect",), "episodes", _collect, "episodes", _identity, None),
+    (("collect",), "seed", _collect, "seed", _identity, None),
+    (("collect",), "workers", _collect, "workers", _identity, None),
+    (("collect",), "keep_failed", _collect, "keep_failed", _identity, None),
+    (("eval",), "policy", _eval, "policy", _identity, None),
+    (("eval",), "policy_dir", _eval, "policy_dir", _identity, None),  # equal, but absent: see the last test
+    (("eval",), "encoder_dir", _eval, "encoder_dir", _identity, None),
+    (("eval",), "name", _eval, "name", _identity, None),
+    (("eval",), "label", _eval, "label", _identity, None),
+    (("eval",), "furniture", _eval, "furniture", _identity, None),
+    (("eval",), "randomness", _eval, "randomness", _identity, None),
+    (("eval",), "rollouts", _eval, "rollouts", _identity, None),
+    (("eval",), "repetitions", _eval, "repetitions", _identity, None),
+    (("eval",), "envs", _eval, "envs", _identity, None),
+    (("eval",), "workers", _eval, "workers", _identity, f"{RUNNER}: EvalConfig.workers=1 but --workers 2; pick one"),
+    (("eval",), "seed", _eval, "seed", _identity, None),
+    (("eval",), "breakdown", _eval, "breakdown", _identity, None),
+    (("eval",), "checkpoint_step", _eval, "checkpoint_step", _identity, None),
+    (("eval",), "encoder_step", _eval, "encoder_step", _identity, None),
+    (("eval",), "action_steps", _eval, "action_steps", _identity, None),
+    (("eval",), "inference_steps", _eval, "inference_steps", _identity, None),
+    (("eval",), "timestep_spacing", _eval, "timestep_spacing", _identity, None),
+    (("eval",), "pose_refine", _eval, "pose_refine", _none_word, None),
+    (("eval",), "jit", _eval, "jit", _identity,
+     f"{RUNNER}: EvalConfig.jit is tri-state (None) while --jit stores False; make it a plain bool = False"),
+    (("eval-hierarchy",), "furniture", _hier, "furniture", _identity, None),
+    (("eval-hierarchy",), "randomness", _hier, "randomness", _identity, None),
+    (("eval-hierarchy",), "low_level", _hier, "low_level", _identity, None),
+    (("eval-hierarchy",), "checkpoints", _hier, "checkpoints", _identity, None),
+    (("eval-hierarchy",), "backend", _hier, "backend", _identity, None),
+    (("eval-hierarchy",), "model", _hier, "model", _identity, None),
+    (("eval-hierarchy",), "base_url", _hier, "base_url", _identity, None),
+    (("eval-hierarchy",), "episodes", _hier, "episodes", _identity, None),
+    (("eval-hierarchy",), "seed", _hier, "seed", _identity, None),
+    (("eval-hierarchy",), "max_queries", _hier, "max_queries", _identity, None),
+    (("eval-hierarchy",), "max_steps", _hier, "max_steps", _identity, None),
+    (("eval-hierarchy",), "max_failures", _hier, "max_failures", _identity, None),
+    (("eval-hierarchy",), "workers", _hier, "workers", _identity, None),
+    (("eval-hierarchy",), "pose_refine", _hier, "pose_refine", _none_word, None),
+    (("collect-states",), "encoder_dir", _states, "encoder_dir", _identity, None),
+    (("collect-states",), "furniture", _states, "furniture", _identity, None),
+    (("collect-states",), "randomness", _states, "randomness", _identity, None),
+    (("collect-states",), "episodes", _states, "episodes", _identity, None),
+    (("collect-states",), "seed", _states, "seed", _identity, None),
+    (("collect-states",), "envs", _states, "envs", _identity, None),
+    (("collect-states",), "workers", _states, "workers", _identity, None),
+]
+
+
+def _row_id(r):
+    return f"{' '.join(r[0])}--{r[1].replace('_', '-')}"
+
+
+@pytest.mark.parametrize("row", [pytest.param(r, marks=pytest.mark.xfail(reason=r[5], strict=False)) if r[5] else r
+                                 for r in ROWS], ids=_row_id)
+def test_flag_default_and_type_match_the_config_field(row):
+    path, dest, cls_of, name, to_field, _ = row
+    cls = cls_of()
+    action = _action(_sub(build_parser(), *path), dest)
+    want = _default(cls, name)
+    got = to_field(action.default)
+    assert got == want, f"qdp {' '.join(path)} {action.option_strings[0]} defaults to {action.default!r}; " \
+                        f"{cls.__name__}.{name} to {want!r}"
+    ftype = _field_type(cls, name)
+    if ftype in (int, float, str, bool) and not action.choices:
+        assert _flag_type(action) is ftype, f"{action.option_strings[0]} parses {_flag_type(action)}, field is {ftype}"
+
+
+def test_collect_jitter_flags_match_the_jitter_config():
+    from qdp.data.collect import JitterConfig
+
+    c = _sub(build_parser(), "collect")
+    j = JitterConfig()
+    assert _action(c, "jitter_pos").default == j.pos
+    assert math.isclose(math.radians(_action(c, "jitter_yaw_deg").default), j.yaw)
+    assert _action(c, "no_jitter").default is (not j.enabled)
+
+
+@pytest.mark.parametrize("dest", ["out_dir", "tasks", "episodes", "seed", "randomness", "robot", "low_level",
+                                  "checkpoints", "pose_refine", "camera", "video_every"])
+def test_demo_flags_match_run_demo(dest):
+    from qdp.agent.demo import run_demo
+
+    flag = {"out_dir": "out"}.get(dest, dest)
+    action = _action(_sub(build_parser(), "demo"), flag)
+    want = inspect.signature(run_demo).parameters[dest].default
+    got = action.default
+    if dest == "tasks":
+        got = tuple(t for t in got.split(","))
+    if dest == "pose_refine":
+        got = _none_word(got)
+    assert got == want
+
+
+# ------------------------------------------------------------------------ qdp train
+def _train_rows():
+    from qdp.policies.qdp.config import FRAMES, POOLS, ROTATIONS, EncoderConfig, DecoderConfig, TrainConfig
+
+    common = [("steps", TrainConfig, "steps", None), ("batch_size", TrainConfig, "batch_size", None),
+              ("lr", TrainConfig, "lr", None), ("seed", TrainConfig, "seed", None),
+              ("device", TrainConfig, "device", None), ("workers", TrainConfig, "num_workers", None),
+              ("threads", TrainConfig, "threads", None)]
+    rows = [(m, *r) for m in ("encoder", "decoder", "bc", "dp3") for r in common]
+    rows += [("encoder", "rotation", EncoderConfig, "rotation", ROTATIONS), ("encoder", "frame", EncoderConfig, "frame", FRAMES),
+             ("encoder", "pool", EncoderConfig, "pool", POOLS), ("encoder", "points", EncoderConfig, "n_points", None),
+             ("decoder", "rotation", DecoderConfig, "rotation", ROTATIONS)]
+    from qdp.policies.bc.modeling import BcConfig
+    from qdp.policies.dp3.modeling import Dp3Config
+
+    rows += [("bc", "points", BcConfig, "n_points", None), ("dp3", "points", Dp3Config, "n_points", None)]
+    return rows
+
+
+@pytest.mark.parametrize("row", _train_rows(), ids=lambda r: f"train {r[0]}--{r[1].replace('_', '-')}")
+def test_train_flags_default_to_the_preset_and_parse_the_fields_type_and_choices(row):
+    model, dest, cls, name, choices = row
+    action = _action(_sub(build_parser(), "train", model), dest)
+    assert action.default is None, "qdp train flags default to None: the preset's value"
+    ftype = _field_type(cls, name)
+    if choices is None:
+        assert _flag_type(action) is ftype
+    else:
+        assert list(action.choices) == list(choices)
+
+
+def test_train_presets_are_the_configs_presets():
+    from qdp.policies.baselines import presets
+    from qdp.policies.qdp.config import PRESETS
+
+    for model in ("encoder", "decoder", "bc", "dp3"):
+        action = _action(_sub(build_parser(), "train", model), "preset")
+        names = PRESETS if model in ("encoder", "decoder") else presets(model)
+        assert list(action.choices) == sorted(names) and action.default in names
+
+
+def test_a_bad_value_reaches_the_user_as_the_configs_message(tmp_path, capsys):
+    from qdp.cli.main import main
+
+    assert main(["train", "decoder", "--store", str(tmp_path / "none.zarr"), "--steps", "0", "--preset", "tiny"]) == 2
+    assert "TrainConfig: steps must be an integer >= 1, got 0" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------- default paths
+@pytest.mark.parametrize("path, dest", [
+    pytest.param(("eval",), "policy_dir", marks=pytest.mark.xfail(
+        reason=f"{RUNNER}: --policy-dir runs/qdp_cpu does not exist in a fresh clone", strict=False)),
+    (("eval-hierarchy",), "checkpoints"), (("demo",), "checkpoints")])
+def test_default_model_folders_exist_in_a_fresh_clone(path, dest):
+    folder = _action(_sub(build_parser(), *path), dest).default
+    assert (ROOT / folder).is_dir(), f"qdp {' '.join(path)} defaults to {folder}, which a clone does not hold"
