@@ -53,6 +53,7 @@ def test_hierarchy_runs_the_shipped_checkpoints_for_a_few_steps(one_leg_env):
     assert low.refiner is not None and ep.queries[0].est_error_mm["part_pos"] < 1.0
 
 
+@pytest.mark.slow
 def test_the_low_level_keeps_part_tracks_within_an_episode_only():
     spec = get_furniture("one_leg")
     low = build_low_level("qdp", spec, str(SHIPPED))

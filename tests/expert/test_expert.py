@@ -46,6 +46,7 @@ def test_grasp_machine_walks_its_states_and_ends_with_the_leg_grasped(env):
     assert skill_succeeded(env.furniture, obs, q)
 
 
+@pytest.mark.slow
 def test_expert_assembles_one_leg_from_a_fresh_layout(env):
     obs, _ = env.reset(seed=3)
     spec = env.furniture
@@ -57,6 +58,7 @@ def test_expert_assembles_one_leg_from_a_fresh_layout(env):
     assert res.success
 
 
+@pytest.mark.slow
 def test_expert_recovers_when_the_tabletop_is_pushed_during_insertion(env):
     obs, _ = env.reset(seed=1, options={"tabletop_in_corner": True})
     spec = env.furniture

@@ -262,6 +262,7 @@ def test_openai_client_sends_images_and_retries_5xx_with_backoff():
     assert body["response_format"] == {"type": "json_object"} and body["temperature"] == 0
 
 
+@pytest.mark.slow
 def test_openai_client_retries_timeouts_and_gives_up_with_a_clear_error(monkeypatch):
     with _Server(["sleep 1.5", "ok"]) as srv:
         c = OpenAIClient(model="m", base_url=srv.url, timeout=0.5, max_retries=2, sleep=lambda s: None)

@@ -34,6 +34,7 @@ def onp_store(tiny_root, tmp_path_factory):
     return cfg, path, summary
 
 
+@pytest.mark.slow
 def test_collected_states_are_the_learned_policys_steps_after_the_expert_prefix(onp_store):
     from qdp.expert.policy import random_assembly_order, task_queries
     from qdp.policies.qdp.onpolicy import prefix_length
@@ -61,6 +62,7 @@ def test_collected_states_are_the_learned_policys_steps_after_the_expert_prefix(
     env.close()
 
 
+@pytest.mark.slow
 def test_collection_resumes_and_refuses_another_policy(onp_store, tiny_root):
     from dataclasses import replace
 
@@ -73,6 +75,7 @@ def test_collection_resumes_and_refuses_another_policy(onp_store, tiny_root):
         collect_states(replace(cfg, encoder_dir=str(tiny_root / "elsewhere")), path, progress=False)
 
 
+@pytest.mark.slow
 def test_on_policy_actions_are_never_imitated(onp_store, tmp_path):
     from qdp.policies.baselines import presets, train_baseline
     from qdp.policies.qdp.train import train_decoder
@@ -85,6 +88,7 @@ def test_on_policy_actions_are_never_imitated(onp_store, tmp_path):
         train_baseline("bc", path, tmp_path / "bc", cfg, tcfg, progress=False)
 
 
+@pytest.mark.slow
 def test_encoder_fine_tunes_on_demonstrations_plus_on_policy_states(small_store, onp_store, tiny_root, tmp_path):
     from qdp.policies.qdp.train import train_encoder
     from qdp.policies.registry import load_model
