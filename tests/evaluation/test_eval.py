@@ -105,7 +105,12 @@ def test_learned_policies_run_through_the_harness_with_diagnostics(small_store, 
         json.loads((tmp_path / f"{pol}.json").read_text())
         outcomes = res["episodes"][0]["outcomes"]
         assert outcomes[0]["skill"] == "stabilize"
-        assert not outcomes[-1]["success"] or res["episodes"][0]["success"]  # chained: stops at a failure
+        # chained: the skills run in order and every one but the last succeeded (a failure ends the
+        # episode); a successful episode ran them all
+        assert [o["skill"] for o in outcomes] == res["skills"][:len(outcomes)]
+        assert all(o["success"] for o in outcomes[:-1])
+        if res["episodes"][0]["success"]:
+            assert len(outcomes) == len(res["skills"]) and outcomes[-1]["success"]
         for o in outcomes:
             assert o["cause"] is None if o["success"] else o["cause"] in ("pose_estimation", "manipulation")
             if pol == "qdp":
@@ -114,6 +119,7 @@ def test_learned_policies_run_through_the_harness_with_diagnostics(small_store, 
                 assert o["est_error_mm"] is None
 
 
+@pytest.mark.slow
 def test_run_rollouts_feeds_every_step_to_the_hook_and_writes_nothing(tmp_path, monkeypatch):
     from qdp.evaluation.harness import run_rollouts
 

@@ -356,7 +356,7 @@ def test_cli_table_curves_sankey(results_dir: Path, tmp_path: Path, capsys):
     out = tmp_path / "t.md"
     assert _cli(["report", "table", *files, "--out", str(out), "--readme", str(readme)]) == 0
     printed = capsys.readouterr().out
-    assert "| QDP |" in out.read_text() or "| QDP | " in out.read_text()
+    assert "| QDP |" in out.read_text()
     assert "qdp report table" in readme.read_text() and "| BC |" in readme.read_text()
     assert str(out) in printed
     cj = tmp_path / "curves.json"

@@ -46,7 +46,7 @@ def test_same_seed_gives_bit_identical_observations(one_leg_env):
         for u, v in zip(x, y):
             assert np.array_equal(u, v)
     c = _roll(one_leg_env, 8, n=0)
-    assert not np.array_equal(a[0][-1], c[0][-1]) or not all(np.array_equal(u, v) for u, v in zip(a[0], c[0]))
+    assert not all(np.array_equal(u, v) for u, v in zip(a[0], c[0]))  # another seed, another reset
 
 
 def test_a_fresh_environment_reproduces_the_same_seed():
