@@ -50,7 +50,7 @@ def _field_type(cls, name: str):
 
 
 def _flag_type(action: argparse.Action):
-    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse.BooleanOptionalAction)):
         return bool
     return action.type or str
 
@@ -204,7 +204,8 @@ def _train_rows():
     from qdp.policies.bc.modeling import BcConfig
     from qdp.policies.dp3.modeling import Dp3Config
 
-    rows += [("bc", "points", BcConfig, "n_points", None), ("dp3", "points", Dp3Config, "n_points", None)]
+    rows += [("bc", "points", BcConfig, "n_points", None), ("dp3", "points", Dp3Config, "n_points", None),
+             ("encoder", "refine", EncoderConfig, "refine", None), ("encoder", "query", EncoderConfig, "query", None)]
     return rows
 
 
@@ -228,6 +229,14 @@ def test_train_presets_are_the_configs_presets():
         action = _action(_sub(build_parser(), "train", model), "preset")
         names = PRESETS if model in ("encoder", "decoder") else presets(model)
         assert list(action.choices) == sorted(names) and action.default in names
+
+
+def test_train_on_off_flags_leave_the_preset_alone_unless_given():
+    p = _sub(build_parser(), "train", "encoder")
+    base = ["--store", "s.zarr"]
+    assert p.parse_args(base).refine is None and p.parse_args(base).query is None
+    assert p.parse_args(base + ["--refine"]).refine is True and p.parse_args(base + ["--no-refine"]).refine is False
+    assert p.parse_args(base + ["--no-query"]).query is False
 
 
 def test_a_bad_value_reaches_the_user_as_the_configs_message(tmp_path, capsys):

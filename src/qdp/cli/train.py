@@ -24,15 +24,13 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     from qdp.policies.qdp.train import train_encoder
 
     p = get_preset(args.preset)
-    shape = {"--rotation": args.rotation, "--points": args.points, "--no-query": args.no_query or None,
-             "--frame": args.frame, "--pool": args.pool, "--refine": args.refine or None,
-             "--no-refine": args.no_refine or None}
+    shape = {"--rotation": args.rotation, "--points": args.points, "--[no-]query": args.query,
+             "--frame": args.frame, "--pool": args.pool, "--[no-]refine": args.refine}
     if args.init and any(v is not None for v in shape.values()):
         given = [k for k, v in shape.items() if v is not None]
         raise ValueError(f"--init fine-tunes an existing encoder with its own configuration; drop {given}")
-    cfg = override(p.encoder, rotation=args.rotation, n_points=args.points, query=False if args.no_query else None,
-                   frame=args.frame, pool=args.pool,
-                   refine=True if args.refine else (False if args.no_refine else None))
+    cfg = override(p.encoder, rotation=args.rotation, n_points=args.points, query=args.query, frame=args.frame,
+                   pool=args.pool, refine=args.refine)
     res = train_encoder(args.store, Path(args.out) / "encoder", cfg, override(p.encoder_train, **_overrides(args)),
                         resume=not args.no_resume, progress=not args.quiet, extra_stores=args.extra_store or [],
                         extra_fraction=args.extra_fraction, init=args.init, extra_bound=args.extra_bound)
@@ -74,15 +72,17 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
+    from qdp.policies.qdp.config import FRAMES, POOLS, PRESETS, ROTATIONS
+
     t = sub.add_parser("train", help="train QDP's encoder or skill decoders from a demonstration store")
     tsub = t.add_subparsers(dest="model", required=True)
 
     def common(q, rotation: bool = False):
         q.add_argument("--store", required=True, help="demonstration store (qdp collect)")
         q.add_argument("--out", default="runs/qdp", help="policy folder (default runs/qdp)")
-        q.add_argument("--preset", default="cpu", help="named preset: cpu | paper | tiny")
+        q.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="named preset (default cpu)")
         if rotation:
-            q.add_argument("--rotation", default=None, choices=["rotinv", "quat"], help="rotation form (default: preset's)")
+            q.add_argument("--rotation", default=None, choices=list(ROTATIONS), help="rotation form (default: preset's)")
         q.add_argument("--steps", type=int, default=None, help="override the preset's optimiser steps")
         q.add_argument("--batch-size", type=int, default=None)
         q.add_argument("--lr", type=float, default=None)
@@ -96,13 +96,14 @@ def register(sub) -> None:
     e = tsub.add_parser("encoder", help="the query-centric encoder (all skills, synthetic clouds)")
     common(e, rotation=True)
     e.add_argument("--points", type=int, default=None, help="points per cloud (default: preset's)")
-    e.add_argument("--frame", default=None, choices=["world", "ee"],
+    e.add_argument("--frame", default=None, choices=list(FRAMES),
                    help="regress in the world frame (paper) or relative to the end-effector")
-    e.add_argument("--pool", default=None, choices=["max", "maxmean"], help="PointNet pooling (default: preset's)")
-    e.add_argument("--refine", action="store_true", help="add the local refinement stage")
-    e.add_argument("--no-refine", action="store_true", help="without the local refinement stage (the paper's encoder)")
-    e.add_argument("--no-query", action="store_true",
-                   help="the w/o query ablation: estimate all parts jointly, read out the queried one")
+    e.add_argument("--pool", default=None, choices=list(POOLS), help="PointNet pooling (default: preset's)")
+    e.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="with (--refine) or without (--no-refine, the paper's encoder) the local refinement stage "
+                        "(default: the preset's; cpu: with)")
+    e.add_argument("--query", action=argparse.BooleanOptionalAction, default=None,
+                   help="--no-query: the w/o query ablation (estimate all parts jointly, read out the queried one)")
     e.add_argument("--extra-store", action="append", default=None, metavar="STORE",
                    help="a store of on-policy states (qdp collect-states) to mix in; repeatable")
     e.add_argument("--extra-fraction", type=float, default=0.5,
