@@ -48,10 +48,15 @@ def small_store(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_policy(small_store, tmp_path_factory):
-    """Encoder and four decoders of the tiny preset, two optimiser steps each: ``(root, results)``."""
+    """Encoder and four decoders of the tiny preset, two optimiser steps each: ``(root, results)``.
+
+    Seeded first: the models' initial weights are drawn before the training loop seeds itself, so
+    without this they would depend on which tests ran before."""
     from qdp.policies.qdp.config import get_preset
     from qdp.policies.qdp.train import train_decoder, train_encoder
+    from qdp.training.loop import seed_everything
 
+    seed_everything(0)
     tiny = get_preset("tiny")
     root = tmp_path_factory.mktemp("policy")
     results = {"encoder": train_encoder(small_store, root / "encoder", tiny.encoder, tiny.encoder_train,

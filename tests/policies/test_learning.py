@@ -112,12 +112,14 @@ SLOW = {"dp3"}  # about 4 s alone on 2 cores; the others take 0.5 to 3 s
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: these tiny models gain nothing from more, and a shared machine thrashes."""
-    n = torch.get_num_threads()
+def _one_thread_and_no_trace():
+    """One torch thread (these tiny models gain nothing from more, and a shared machine thrashes);
+    the global RNG is given back as it was, so later tests do not depend on these running."""
+    n, state = torch.get_num_threads(), torch.get_rng_state()
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+    torch.set_rng_state(state)
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in CASES])
