@@ -37,6 +37,12 @@ SMALL_STORE_CFG = _small_cfg()
 
 
 @pytest.fixture(scope="session")
+def small_store_cfg():
+    """The collection configuration of :func:`small_store` (test modules cannot import conftest)."""
+    return SMALL_STORE_CFG
+
+
+@pytest.fixture(scope="session")
 def small_store(tmp_path_factory):
     """Two scripted one_leg demonstrations (Low randomness) in a fresh store."""
     from qdp.data.collect import collect
@@ -45,3 +51,24 @@ def small_store(tmp_path_factory):
     summary = collect(SMALL_STORE_CFG, path, progress=False)
     assert summary["episodes_in_store"] == 2
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_policy(small_store, tmp_path_factory):
+    """Encoder and four decoders of the tiny preset, two optimiser steps each: ``(root, results)``.
+
+    Seeded first: the models' initial weights are drawn before the training loop seeds itself, so
+    without this they would depend on which tests ran before."""
+    from qdp.policies.qdp.config import get_preset
+    from qdp.policies.qdp.train import train_decoder, train_encoder
+    from qdp.training.loop import seed_everything
+
+    seed_everything(0)
+    tiny = get_preset("tiny")
+    root = tmp_path_factory.mktemp("policy")
+    results = {"encoder": train_encoder(small_store, root / "encoder", tiny.encoder, tiny.encoder_train,
+                                        progress=False)}
+    for s in ("stabilize", "grasp", "insert", "screw"):
+        results[s] = train_decoder(small_store, s, root / f"decoder_{s}", tiny.decoder, tiny.decoder_train,
+                                   progress=False)
+    return root, results

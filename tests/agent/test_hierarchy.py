@@ -19,6 +19,7 @@ def _agent(spec, low, **cfg):
     return HierarchicalAgent(VlmPlanner(spec, RuleBasedPlanner(), config=PlannerConfig()), low, AgentConfig(**cfg))
 
 
+@pytest.mark.slow
 def test_hierarchy_over_the_expert_assembles_one_leg(one_leg_env):
     spec = one_leg_env.furniture
     ep = _agent(spec, build_low_level("expert", spec)).run_episode(one_leg_env, seed=0)
@@ -41,6 +42,7 @@ def test_one_leg_planner_names_only_the_target_leg(one_leg_env):
     assert f"marked {legs[0].id}" in planner._system().text
 
 
+@pytest.mark.slow
 def test_hierarchy_runs_the_shipped_checkpoints_for_a_few_steps(one_leg_env):
     spec = one_leg_env.furniture
     low = build_low_level("qdp", spec, str(SHIPPED))
@@ -52,6 +54,7 @@ def test_hierarchy_runs_the_shipped_checkpoints_for_a_few_steps(one_leg_env):
     assert low.refiner is not None and ep.queries[0].est_error_mm["part_pos"] < 1.0
 
 
+@pytest.mark.slow
 def test_the_low_level_keeps_part_tracks_within_an_episode_only():
     spec = get_furniture("one_leg")
     low = build_low_level("qdp", spec, str(SHIPPED))
@@ -79,6 +82,7 @@ def test_low_level_errors_say_what_to_do(tmp_path):
         build_low_level("qdp", spec, None)
 
 
+@pytest.mark.slow
 def test_demo_writes_a_video_and_a_per_skill_summary(tmp_path):
     import imageio.v2 as imageio
 
@@ -109,6 +113,7 @@ def test_demo_cli_refuses_bad_arguments(capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_hierarchy_evaluation_resumes_and_refuses_another_config(tmp_path):
     from qdp.agent.evaluate import HierarchyEvalConfig, evaluate_hierarchy
 

@@ -13,6 +13,7 @@ from qdp.assembly.transforms import rot6d_action
 R_DOWN = np.diag([1.0, -1.0, -1.0])
 
 
+@pytest.mark.slow
 def test_environments_step_in_parallel_subprocesses():
     envs = make_vector_env(2, furniture="one_leg", randomness="low")
     try:
@@ -33,6 +34,7 @@ def test_vector_env_rejects_zero_workers():
         make_vector_env(0)
 
 
+@pytest.mark.slow
 def test_demo_command_runs_the_hierarchy_and_writes_a_video_and_a_summary(tmp_path):
     out = tmp_path / "demo"
     proc = subprocess.run(

@@ -41,6 +41,7 @@ def _marks(env, tracker, obs):
 
 
 # ---------------------------------------------------------------- marks and ids
+@pytest.mark.slow
 def test_marks_on_a_rendered_scene_and_ids_survive_motion(env):
     obs, _ = env.reset(seed=0)
     tr = MarkTracker()
@@ -238,6 +239,7 @@ class _Server:
 REQ = VlmRequest("replan", [VlmMessage("system", "sys"), VlmMessage("user", "look", [b"\x89PNG fake"])])
 
 
+@pytest.mark.slow
 def test_openai_client_sends_images_and_retries_5xx_with_backoff():
     sleeps = []
     with _Server(["http500", "http503", "ok"]) as srv:
@@ -252,6 +254,7 @@ def test_openai_client_sends_images_and_retries_5xx_with_backoff():
     assert body["response_format"] == {"type": "json_object"} and body["temperature"] == 0
 
 
+@pytest.mark.slow
 def test_openai_client_retries_timeouts_and_gives_up_with_a_clear_error(monkeypatch):
     with _Server(["sleep 1.5", "ok"]) as srv:
         c = OpenAIClient(model="m", base_url=srv.url, timeout=0.5, max_retries=2, sleep=lambda s: None)
@@ -288,6 +291,7 @@ def test_record_then_replay_gives_the_same_answers(tmp_path):
 
 
 # ---------------------------------------------------------------- the loop and the evaluation
+@pytest.mark.slow
 def test_vlm_pc_replans_after_a_perturbation_and_history_matters(env, tmp_path):
     world = EpisodeWorld(env, seed=2, options=THREE_IN)
     pl = VlmPlanner(world.spec, RuleBasedPlanner(), config=PlannerConfig(history=3))
