@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 
 def run_one(args: tuple[str, str, int]) -> dict:
     furniture, randomness, seed = args
-    from qdp.evaluation.rollout import run_task
+    from qdp.rollout.runner import run_task
     from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
     from qdp.sim.env import AssemblyEnv
 

@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from qdp.evaluation.runner import SKILL_NAMES
+from qdp.rollout.runner import SKILL_NAMES
 
 QDP = ".venv/bin/qdp" if Path(".venv/bin/qdp").exists() else "qdp"
 

@@ -2,7 +2,9 @@
 
 Rooms (the sub-packages of ``qdp``) are ordered as the design notes (DESIGN.md) draw them: a room
 imports only the rooms below it. One difference, by what the code does: ``training`` (the generic
-loop, its config, checkpoints) sits *below* ``policies``, whose training entry points call it.
+loop, its config, checkpoints) sits *below* ``policies``, whose training entry points call it; and
+``rollout`` (the one episode runner), which the notes leave inside evaluation, is a room of its own
+between ``expert`` and ``data``, since demonstration collection runs its episodes through it too.
 ``ROOMS`` is the one table of that order; the tests read every
 ``import`` statement with :mod:`ast` (nothing is imported) and check
 
@@ -32,12 +34,13 @@ ROOMS: dict[str, set[str]] = {
     "assembly": {"common"},         # pure domain: furniture, Skill / Query, transforms, predicates
     "sim": {"assembly"},            # MuJoCo scene, robots, threads, cameras, the environments
     "expert": {"sim"},              # the scripted FSM skills, assembly orders
-    "data": {"expert"},             # the store, collection (runs the expert), sampler, replay
+    "rollout": {"expert"},          # the one episode runner: queries until done or time-out, judged
+    "data": {"rollout"},            # the store, collection (runs the expert), sampler, replay
     "perception": {"assembly"},     # point clouds; the robot's hand reaches it as data, not from sim
     "models": {"common"},           # network blocks
     "training": {"models"},         # the generic loop, its config, checkpoints, metric sinks
     "policies": {"training", "perception", "data"},  # QDP, BC, DP3: configs, models, runtimes
-    "evaluation": {"policies"},     # roll-outs, the harness, on-policy state collection, tables
+    "evaluation": {"policies"},     # the policy factory, the harness, on-policy state collection, tables
     "planner": {"evaluation"},      # segmenters, marks, VLM clients and the rule-based planner
     "agent": {"planner"},           # the hierarchy: planner -> query -> skill runtime
     "cli": {"agent"},               # the ``qdp`` sub-commands; nothing imports it
@@ -66,8 +69,6 @@ OPTIONAL_EXTRAS = {
 
 # (importer, imported room) pairs still pointing the wrong way, in files owned by other engineers.
 KNOWN_VIOLATIONS: dict[tuple[str, str], str] = {
-    ("qdp.data.collect", "evaluation"): "TODO(runner engineer, store engineer): the one episode runner "
-                                        "(rollout.run_task) moves to a room data may import",
 }
 
 # qdp modules whose in-function qdp imports are still to be lifted (none hides a cycle), owned by others.

@@ -5,9 +5,9 @@ import pytest
 
 from qdp.assembly import NO_CONTACT, Query, Skill, square_table
 from qdp.assembly.predicates import skill_succeeded
-from qdp.evaluation.rollout import run_task
 from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
 from qdp.policies.base import Policy
+from qdp.rollout.runner import run_task
 from qdp.sim.env import AssemblyEnv
 
 

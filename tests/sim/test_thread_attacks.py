@@ -454,7 +454,7 @@ def test_the_expert_seats_a_leg_without_turning_the_tabletop():
     start of the screw skill until the leg is seated the tabletop (in the fixture) turns
     < 2 degrees (measured 0.003-0.02 degrees on seeds 0, 3, 4)."""
     from qdp.assembly.skills import Skill
-    from qdp.evaluation.rollout import run_task
+    from qdp.rollout.runner import run_task
     from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
 
     env = AssemblyEnv(furniture="one_leg", randomness="med")

@@ -21,7 +21,7 @@ import numpy as np
 
 from qdp.agent.hierarchy import OUTCOMES
 from qdp.evaluation.episode_log import EpisodeLog, append_record, log_folder, write_results
-from qdp.evaluation.runner import SKILL_NAMES
+from qdp.rollout.runner import SKILL_NAMES
 from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent, low_level_choice
 from qdp.evaluation.policies import build_policy, model_folders
 from qdp.evaluation.provenance import provenance

@@ -31,7 +31,7 @@ from qdp.planner.benchmark import query_name
 from qdp.assembly.predicates import assembled_pairs, scene_state_from_obs
 from qdp.evaluation.perturbations import clear_view
 from qdp.evaluation.policies import PolicyChoice, build_policy
-from qdp.evaluation.runner import PolicyBatch, run_episodes
+from qdp.rollout.runner import PolicyBatch, run_episodes
 from qdp.planner.loop import PlannerAnswerError
 
 OUTCOMES = ("success", "planner_done", "invalid_answer", "no_progress", "query_limit", "step_limit", "sim_unstable")
@@ -165,7 +165,7 @@ class HierarchicalAgent:
 
 
 class _HierarchyRun:
-    """One hierarchy episode as the runner's :class:`~qdp.evaluation.runner.Episode`: the planner
+    """One hierarchy episode as the runner's :class:`~qdp.rollout.runner.Episode`: the planner
     names each query, the low level is reset per query, the hand clears the view after a skill."""
 
     def __init__(self, agent: HierarchicalAgent, seed: int, options: dict | None, observer):

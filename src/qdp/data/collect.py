@@ -27,9 +27,9 @@ import numpy as np
 
 from qdp.assembly.transforms import mat_from_rot6d, mat_to_quat, quat_to_mat
 from qdp.data.store import DemoStore, DemoWriter, check_out_path
-from qdp.evaluation.rollout import run_task
 from qdp.expert.config import EXPERT_VERSION
 from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
+from qdp.rollout.runner import run_task
 from qdp.sim.env import AssemblyEnv
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from qdp.assembly.skills import Skill
 from qdp.evaluation.episode_log import EpisodeLog, append_record, log_folder, write_results
 from qdp.evaluation.policies import POLICY_KINDS, PolicyChoice, model_folders, policy_factory
-from qdp.evaluation.runner import SKILL_NAMES, default_setup, run_lockstep
+from qdp.rollout.runner import SKILL_NAMES, default_setup, run_lockstep
 from qdp.assembly.skills import NO_CONTACT, Query
 from qdp.common.files import read_jsonl
 from qdp.common.video import VideoWriter, caption

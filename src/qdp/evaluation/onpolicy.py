@@ -36,8 +36,7 @@ from qdp.data.collect import append_row, empty_rows
 from qdp.data.sources import ONPOLICY_SOURCE
 from qdp.data.store import DemoStore, DemoWriter, StoreError
 from qdp.evaluation.harness import EvalConfig, make_policy_factory
-from qdp.evaluation.lockstep import default_setup, run_lockstep
-from qdp.evaluation.rollout import run_task
+from qdp.rollout.runner import default_setup, run_lockstep, run_task
 from qdp.expert.policy import ExpertPolicy
 from qdp.sim.env import AssemblyEnv
 

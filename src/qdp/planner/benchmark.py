@@ -4,7 +4,7 @@ Each episode resets a seeded ``square_table`` scene; the planner chooses queries
 (:mod:`qdp.planner.oracle`) reads the true simulator state and says which queries are correct
 next. A chosen query that is not correct ends the episode as an incorrect skill or object query.
 A correct query is executed by the scripted expert through the one episode runner
-(:func:`qdp.evaluation.runner.run_task`); when it fails, the simulator state from before it is
+(:func:`qdp.rollout.runner.run_task`); when it fails, the simulator state from before it is
 restored and the skill retried (another expert seed) up to ``retries`` times; if it never
 succeeds the episode ends as **skill failed** (a low-level failure, not the planner's).
 
@@ -31,8 +31,8 @@ from qdp.planner.loop import PlannerAnswerError, PlannerConfig, VlmPlanner
 from qdp.planner.oracle import classify, correct_queries, true_status
 from qdp.assembly.transforms import quat_to_mat, yaw_of
 from qdp.evaluation.provenance import provenance
-from qdp.evaluation.runner import run_task
 from qdp.expert.policy import ExpertPolicy
+from qdp.rollout.runner import run_task
 from qdp.sim.env import AssemblyEnv
 
 VARIANTS: dict[str, dict] = {

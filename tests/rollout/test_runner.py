@@ -3,7 +3,7 @@
 import numpy as np
 
 from qdp.assembly.skills import NO_CONTACT, SKILL_TIMEOUTS, Query, Skill
-from qdp.evaluation.runner import PolicyBatch, QueryList, run_episodes, run_task
+from qdp.rollout.runner import PolicyBatch, QueryList, run_episodes, run_task
 
 
 class _Hold:
@@ -57,7 +57,7 @@ def test_a_skill_ends_at_its_time_out_and_is_judged_by_the_predicate(one_leg_env
 
 
 def test_lockstep_batches_one_policy_call_per_step_over_live_environments():
-    from qdp.evaluation.runner import default_setup
+    from qdp.rollout.runner import default_setup
     from qdp.sim.env import AssemblyEnv
 
     envs = [AssemblyEnv(furniture="one_leg") for _ in range(2)]

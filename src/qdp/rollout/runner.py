@@ -13,7 +13,7 @@ environment runs its own *episode*, an :class:`Episode` object that decides
 
 The runner owns what is the same everywhere: the policy's terminal check before every action, the
 skill time-outs (:data:`SKILL_TIMEOUTS`), the judgement of each skill by the shared predicate
-(:func:`qdp.expert.policy.skill_succeeded`) on the last observation, a divergence ending the
+(:func:`qdp.assembly.predicates.skill_succeeded`) on the last observation, a divergence ending the
 episode, the failure cause, and whole-task success (:func:`qdp.assembly.predicates.task_success`).
 
 One control step of one environment, in order: the policy's ``done``; if done or the budget is
