@@ -17,8 +17,11 @@ then the learned policy takes over: every skill gets its share of on-policy stat
 
 The actions in such a store are the learned policy's, not demonstrations: the decoders' training
 refuses it (``source: onpolicy`` in its attributes, :func:`qdp.data.sources.check_demonstrations`).
-It lives in ``evaluation`` because it is a roll-out of the learned policy (the harness's
-policies, lockstep stepping) whose steps are recorded; ``data`` sits below and may not import it.
+Where it sits: it runs its episodes on the one episode runner (:mod:`qdp.rollout.runner`, lockstep
+stepping) and writes the store of ``data``, neither of which needs the evaluation harness; but it
+builds the learned policy with the one policy factory (:func:`qdp.evaluation.policies.policy_factory`,
+the same loading as ``qdp eval``), which lives in ``evaluation``, so it does too. ``data``, below
+``policies``, may not import a policy and so cannot hold it.
 """
 
 from __future__ import annotations
@@ -35,9 +38,9 @@ from qdp.assembly.furniture import get_furniture
 from qdp.data.collect import append_row, empty_rows
 from qdp.data.sources import ONPOLICY_SOURCE
 from qdp.data.store import DemoStore, DemoWriter, StoreError
-from qdp.evaluation.harness import EvalConfig, make_policy_factory
-from qdp.rollout.runner import default_setup, run_lockstep, run_task
+from qdp.evaluation.policies import PolicyChoice, policy_factory
 from qdp.expert.policy import ExpertPolicy
+from qdp.rollout.runner import default_setup, run_lockstep, run_task
 from qdp.sim.env import AssemblyEnv
 
 
@@ -96,9 +99,8 @@ def collect_chunk(cfg: StateCollectConfig, seeds: list[int]) -> list[tuple[dict[
     import torch
 
     torch.set_num_threads(1)
-    ecfg = EvalConfig(policy="qdp", policy_dir=cfg.policy_dir, encoder_dir=cfg.encoder_dir, furniture=cfg.furniture,
-                      randomness=cfg.randomness, rollouts=len(seeds), repetitions=1, seed=int(seeds[0]))
-    make_policy = make_policy_factory(ecfg, get_furniture(cfg.furniture))
+    choice = PolicyChoice("qdp", cfg.policy_dir, encoder_dir=cfg.encoder_dir, seed=int(seeds[0]))
+    make_policy = policy_factory(choice, get_furniture(cfg.furniture))
     rows: dict[int, dict] = {}
     last_query: dict[int, object] = {}
     out: list[tuple[dict, dict]] = []
