@@ -3,8 +3,7 @@ choices, so the command and the library cannot drift apart.
 
 Each row below names a sub-command's flag (its ``dest``), the config field it fills and how the
 flag's value maps onto the field. A flag whose default is ``None`` in ``qdp train`` means "the
-preset's" and is checked for type and choices only. Known drift in configs owned elsewhere is
-marked ``xfail`` with the owner and the change needed.
+preset's" and is checked for type and choices only.
 """
 
 from __future__ import annotations
@@ -88,59 +87,56 @@ def _states():
     return StateCollectConfig
 
 
-RUNNER = "runner engineer (evaluation/harness.py EvalConfig, cli/eval.py)"
-STORE = "store engineer (data/collect.py CollectConfig)"
-
-# (sub-command, flag dest, config, field, flag value -> field value, xfail reason or None)
+# (sub-command, flag dest, config, field, flag value -> field value)
 ROWS = [
-    (("collect",), "furniture", _collect, "furniture", _identity, None),
-    (("collect",), "randomness", _collect, "randomness", _identity, None),
-    (("collect",), "episodes", _collect, "episodes", _identity, None),
-    (("collect",), "seed", _collect, "seed", _identity, None),
-    (("collect",), "workers", _collect, "workers", _identity, None),
-    (("collect",), "keep_failed", _collect, "keep_failed", _identity, None),
-    (("eval",), "policy", _eval, "policy", _identity, None),
-    (("eval",), "policy_dir", _eval, "policy_dir", _identity, None),  # equal, but absent: see the last test
-    (("eval",), "encoder_dir", _eval, "encoder_dir", _identity, None),
-    (("eval",), "name", _eval, "name", _identity, None),
-    (("eval",), "label", _eval, "label", _identity, None),
-    (("eval",), "furniture", _eval, "furniture", _identity, None),
-    (("eval",), "randomness", _eval, "randomness", _identity, None),
-    (("eval",), "rollouts", _eval, "rollouts", _identity, None),
-    (("eval",), "repetitions", _eval, "repetitions", _identity, None),
-    (("eval",), "envs", _eval, "envs", _identity, None),
-    (("eval",), "workers", _eval, "workers", _identity, f"{RUNNER}: EvalConfig.workers=1 but --workers 2; pick one"),
-    (("eval",), "seed", _eval, "seed", _identity, None),
-    (("eval",), "breakdown", _eval, "breakdown", _identity, None),
-    (("eval",), "checkpoint_step", _eval, "checkpoint_step", _identity, None),
-    (("eval",), "encoder_step", _eval, "encoder_step", _identity, None),
-    (("eval",), "action_steps", _eval, "action_steps", _identity, None),
-    (("eval",), "inference_steps", _eval, "inference_steps", _identity, None),
-    (("eval",), "timestep_spacing", _eval, "timestep_spacing", _identity, None),
-    (("eval",), "pose_refine", _eval, "pose_refine", _none_word, None),
-    (("eval",), "jit", _eval, "jit", _identity,
-     f"{RUNNER}: EvalConfig.jit is tri-state (None) while --jit stores False; make it a plain bool = False"),
-    (("eval-hierarchy",), "furniture", _hier, "furniture", _identity, None),
-    (("eval-hierarchy",), "randomness", _hier, "randomness", _identity, None),
-    (("eval-hierarchy",), "low_level", _hier, "low_level", _identity, None),
-    (("eval-hierarchy",), "checkpoints", _hier, "checkpoints", _identity, None),
-    (("eval-hierarchy",), "backend", _hier, "backend", _identity, None),
-    (("eval-hierarchy",), "model", _hier, "model", _identity, None),
-    (("eval-hierarchy",), "base_url", _hier, "base_url", _identity, None),
-    (("eval-hierarchy",), "episodes", _hier, "episodes", _identity, None),
-    (("eval-hierarchy",), "seed", _hier, "seed", _identity, None),
-    (("eval-hierarchy",), "max_queries", _hier, "max_queries", _identity, None),
-    (("eval-hierarchy",), "max_steps", _hier, "max_steps", _identity, None),
-    (("eval-hierarchy",), "max_failures", _hier, "max_failures", _identity, None),
-    (("eval-hierarchy",), "workers", _hier, "workers", _identity, None),
-    (("eval-hierarchy",), "pose_refine", _hier, "pose_refine", _none_word, None),
-    (("collect-states",), "encoder_dir", _states, "encoder_dir", _identity, None),
-    (("collect-states",), "furniture", _states, "furniture", _identity, None),
-    (("collect-states",), "randomness", _states, "randomness", _identity, None),
-    (("collect-states",), "episodes", _states, "episodes", _identity, None),
-    (("collect-states",), "seed", _states, "seed", _identity, None),
-    (("collect-states",), "envs", _states, "envs", _identity, None),
-    (("collect-states",), "workers", _states, "workers", _identity, None),
+    (("collect",), "furniture", _collect, "furniture", _identity),
+    (("collect",), "randomness", _collect, "randomness", _identity),
+    (("collect",), "episodes", _collect, "episodes", _identity),
+    (("collect",), "seed", _collect, "seed", _identity),
+    (("collect",), "workers", _collect, "workers", _identity),
+    (("collect",), "keep_failed", _collect, "keep_failed", _identity),
+    (("eval",), "policy", _eval, "policy", _identity),
+    (("eval",), "policy_dir", _eval, "policy_dir", _identity),
+    (("eval",), "encoder_dir", _eval, "encoder_dir", _identity),
+    (("eval",), "name", _eval, "name", _identity),
+    (("eval",), "label", _eval, "label", _identity),
+    (("eval",), "furniture", _eval, "furniture", _identity),
+    (("eval",), "randomness", _eval, "randomness", _identity),
+    (("eval",), "rollouts", _eval, "rollouts", _identity),
+    (("eval",), "repetitions", _eval, "repetitions", _identity),
+    (("eval",), "envs", _eval, "envs", _identity),
+    (("eval",), "workers", _eval, "workers", _identity),
+    (("eval",), "seed", _eval, "seed", _identity),
+    (("eval",), "breakdown", _eval, "breakdown", _identity),
+    (("eval",), "checkpoint_step", _eval, "checkpoint_step", _identity),
+    (("eval",), "encoder_step", _eval, "encoder_step", _identity),
+    (("eval",), "action_steps", _eval, "action_steps", _identity),
+    (("eval",), "inference_steps", _eval, "inference_steps", _identity),
+    (("eval",), "timestep_spacing", _eval, "timestep_spacing", _identity),
+    (("eval",), "pose_refine", _eval, "pose_refine", _none_word),
+    (("eval",), "jit", _eval, "jit", _identity),
+    (("eval",), "hold_until_at_hole", _eval, "hold_until_at_hole", _identity),
+    (("eval-hierarchy",), "furniture", _hier, "furniture", _identity),
+    (("eval-hierarchy",), "randomness", _hier, "randomness", _identity),
+    (("eval-hierarchy",), "low_level", _hier, "low_level", _identity),
+    (("eval-hierarchy",), "checkpoints", _hier, "checkpoints", _identity),
+    (("eval-hierarchy",), "backend", _hier, "backend", _identity),
+    (("eval-hierarchy",), "model", _hier, "model", _identity),
+    (("eval-hierarchy",), "base_url", _hier, "base_url", _identity),
+    (("eval-hierarchy",), "episodes", _hier, "episodes", _identity),
+    (("eval-hierarchy",), "seed", _hier, "seed", _identity),
+    (("eval-hierarchy",), "max_queries", _hier, "max_queries", _identity),
+    (("eval-hierarchy",), "max_steps", _hier, "max_steps", _identity),
+    (("eval-hierarchy",), "max_failures", _hier, "max_failures", _identity),
+    (("eval-hierarchy",), "workers", _hier, "workers", _identity),
+    (("eval-hierarchy",), "pose_refine", _hier, "pose_refine", _none_word),
+    (("collect-states",), "encoder_dir", _states, "encoder_dir", _identity),
+    (("collect-states",), "furniture", _states, "furniture", _identity),
+    (("collect-states",), "randomness", _states, "randomness", _identity),
+    (("collect-states",), "episodes", _states, "episodes", _identity),
+    (("collect-states",), "seed", _states, "seed", _identity),
+    (("collect-states",), "envs", _states, "envs", _identity),
+    (("collect-states",), "workers", _states, "workers", _identity),
 ]
 
 
@@ -148,10 +144,9 @@ def _row_id(r):
     return f"{' '.join(r[0])}--{r[1].replace('_', '-')}"
 
 
-@pytest.mark.parametrize("row", [pytest.param(r, marks=pytest.mark.xfail(reason=r[5], strict=False)) if r[5] else r
-                                 for r in ROWS], ids=_row_id)
+@pytest.mark.parametrize("row", ROWS, ids=_row_id)
 def test_flag_default_and_type_match_the_config_field(row):
-    path, dest, cls_of, name, to_field, _ = row
+    path, dest, cls_of, name, to_field = row
     cls = cls_of()
     action = _action(_sub(build_parser(), *path), dest)
     want = _default(cls, name)
@@ -247,10 +242,98 @@ def test_a_bad_value_reaches_the_user_as_the_configs_message(tmp_path, capsys):
 
 
 # --------------------------------------------------------------------- default paths
-@pytest.mark.parametrize("path, dest", [
-    pytest.param(("eval",), "policy_dir", marks=pytest.mark.xfail(
-        reason=f"{RUNNER}: --policy-dir runs/qdp_cpu does not exist in a fresh clone", strict=False)),
-    (("eval-hierarchy",), "checkpoints"), (("demo",), "checkpoints")])
+@pytest.mark.parametrize("path, dest", [(("eval",), "policy_dir"), (("eval-hierarchy",), "checkpoints"),
+                                        (("demo",), "checkpoints")])
 def test_default_model_folders_exist_in_a_fresh_clone(path, dest):
     folder = _action(_sub(build_parser(), *path), dest).default
     assert (ROOT / folder).is_dir(), f"qdp {' '.join(path)} defaults to {folder}, which a clone does not hold"
+
+
+# ------------------------------------------------------------- choices and validation
+def test_eval_choices_are_the_configs():
+    from qdp.assembly.furniture import FURNITURE
+    from qdp.evaluation.harness import BREAKDOWNS, POLICIES
+    from qdp.models.diffusion import SPACINGS
+    from qdp.sim.randomness import LEVELS
+
+    e = _sub(build_parser(), "eval")
+    assert list(_action(e, "policy").choices) == list(POLICIES)
+    assert list(_action(e, "breakdown").choices) == [b for b in BREAKDOWNS if b is not None]
+    assert list(_action(e, "timestep_spacing").choices) == list(SPACINGS)
+    assert set(_action(e, "furniture").choices) == set(FURNITURE)
+    assert set(_action(e, "randomness").choices) == set(LEVELS)
+
+
+def test_eval_hold_flag_is_on_by_default_and_release_anywhere_turns_it_off():
+    e = _sub(build_parser(), "eval")
+    assert e.parse_args([]).hold_until_at_hole is True
+    assert e.parse_args(["--hold-until-at-hole"]).hold_until_at_hole is True
+    assert e.parse_args(["--release-anywhere"]).hold_until_at_hole is False
+    with pytest.raises(SystemExit):
+        e.parse_args(["--hold-until-at-hole", "--release-anywhere"])
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(envs=0), r"envs must be an integer >= 1, got 0"),
+    (dict(workers=0), r"workers must be an integer >= 1, got 0"),
+    (dict(seed=-1), r"seed must be an integer >= 0, got -1"),
+    (dict(action_steps=0), r"action_steps must be an integer >= 1 or None, got 0"),
+    (dict(inference_steps=2.5), r"inference_steps must be an integer >= 1 or None"),
+    (dict(timestep_spacing="random"), r"timestep_spacing 'random' is not one of \['leading', 'trailing', 'linspace'\]"),
+    (dict(randomness="extreme"), r"randomness 'extreme' is not one of \['low', 'med', 'high'\]"),
+    (dict(furniture="chair"), r"furniture 'chair' is not one of"),
+    (dict(jit=None), r"jit must be True or False, got None"),
+    (dict(hold_until_at_hole=None), r"hold_until_at_hole must be True or False, got None"),
+])
+def test_eval_config_names_the_bad_field(kw, message):
+    from qdp.evaluation.harness import EvalConfig
+
+    with pytest.raises(ValueError, match=r"^EvalConfig: .*" + message):
+        EvalConfig(**kw)
+
+
+def test_eval_config_lists_every_bad_field_at_once():
+    from qdp.evaluation.harness import EvalConfig
+
+    with pytest.raises(ValueError) as e:
+        EvalConfig(envs=0, seed=-3, furniture="chair")
+    assert all(f in str(e.value) for f in ("envs", "seed", "furniture"))
+
+
+def test_an_eval_log_of_the_tri_state_days_resumes_under_what_none_meant(tmp_path):
+    """``hold_until_at_hole`` and ``jit`` were None for "the default" (on, off): a log whose header
+    says None resumes with those values and only with them."""
+    import json
+
+    from qdp.evaluation.episode_log import HEADER
+    from qdp.evaluation.harness import EvalConfig, _legacy_ignore
+
+    folder = tmp_path / "qdp.episodes"
+    folder.mkdir()
+    (folder / HEADER).write_text(json.dumps({"config": {"hold_until_at_hole": None, "jit": None}}))
+    assert set(_legacy_ignore(folder, EvalConfig())) == {"hold_until_at_hole", "jit"}
+    assert _legacy_ignore(folder, EvalConfig(hold_until_at_hole=False, jit=True)) == ()
+    (folder / HEADER).write_text(json.dumps({"config": {"hold_until_at_hole": False}}))  # --release-anywhere
+    assert _legacy_ignore(folder, EvalConfig()) == ("jit",)  # compared: False there, True now
+    assert _legacy_ignore(tmp_path / "none.episodes", EvalConfig()) == ()
+
+
+@pytest.mark.slow  # an episode; the rule itself is the fast test above
+def test_evaluate_resumes_a_tri_state_log_and_refuses_it_another_value(tmp_path):
+    import json
+
+    from qdp.evaluation.episode_log import HEADER, LogMismatch
+    from qdp.evaluation.harness import EvalConfig, evaluate
+
+    cfg = dict(policy="expert", furniture="one_leg", randomness="low", rollouts=1, repetitions=1, envs=1, workers=1)
+    out = tmp_path / "expert.json"
+    evaluate(EvalConfig(**cfg), out, progress=False)
+    head = out.with_name("expert.episodes") / HEADER
+    h = json.loads(head.read_text())
+    h["config"]["hold_until_at_hole"] = None
+    del h["config"]["jit"]  # older still: no such field
+    head.write_text(json.dumps(h))
+    evaluate(EvalConfig(**cfg), out, progress=False)
+    assert [p.name for p in head.parent.glob("part-*")] == ["part-000.jsonl"]  # resumed: nothing re-run
+    with pytest.raises(LogMismatch, match="hold_until_at_hole = None there, False now"):
+        evaluate(EvalConfig(**cfg, hold_until_at_hole=False), out, progress=False)

@@ -15,9 +15,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      breakdown=args.breakdown, checkpoint_step=args.checkpoint_step,
                      encoder_step=args.encoder_step, action_steps=args.action_steps,
                      inference_steps=args.inference_steps, timestep_spacing=args.timestep_spacing,
-                     hold_until_at_hole=False if args.release_anywhere else None,
+                     hold_until_at_hole=args.hold_until_at_hole,
                      pose_refine=None if args.pose_refine == "none" else args.pose_refine,
-                     jit=True if args.jit else None, row=None if args.row == "none" else args.row)
+                     jit=args.jit, row=None if args.row == "none" else args.row)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -48,6 +48,8 @@ def _cmd_eval_hierarchy(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
+    from qdp.evaluation.policies import POLICY_KINDS  # not the harness: `qdp --help` loads no MuJoCo
+
     h = sub.add_parser("eval-hierarchy", help="evaluate the whole hierarchy (planner + low level): legs assembled "
                                               "over N episodes (resumable)")
     h.add_argument("--furniture", default="square_table", choices=["one_leg", "square_table"])
@@ -67,13 +69,17 @@ def register(sub) -> None:
     h.add_argument("--out", default=None, help="results JSON (default results/hierarchy/<low>_<furniture>_<rand>.json)")
     h.add_argument("--quiet", action="store_true")
     h.add_argument("--pose-refine", default="icp", choices=["icp", "none"],
-                   help="qdp: fit the parts' meshes to the cloud from the encoder's estimates (icp, default) "
-                        "or use the encoder's estimates as they are (none, the paper's low level)")
+                   help="qdp: fit the parts' meshes to the cloud from the encoder's estimates (icp, default, "
+                        "as qdp demo) or use the encoder's estimates as they are (none, the paper's low level "
+                        "and qdp eval's default)")
     h.set_defaults(func=_cmd_eval_hierarchy)
 
     e = sub.add_parser("eval", help="evaluate a policy per skill with the paper's protocol (resumable)")
-    e.add_argument("--policy", default="qdp", help="expert | qdp | qdp-a | bc | dp3")
-    e.add_argument("--policy-dir", default="runs/qdp_cpu", help="folder written by qdp train (ablations: their own)")
+    e.add_argument("--policy", default="qdp", choices=list(POLICY_KINDS),
+                   help="qdp: encoder + decoders; qdp-a: decoders on true states; expert: the scripted FSM")
+    e.add_argument("--policy-dir", default="checkpoints/qdp_cpu_square_table",
+                   help="model folder: the shipped one (default) or one written by qdp train (ablations: their "
+                        "own); unused by the expert")
     e.add_argument("--encoder-dir", default=None,
                    help="folder holding encoder/ when it is not --policy-dir (e.g. the w/o query ablation)")
     e.add_argument("--name", default=None, help="row name (default: policy[-breakdown])")
@@ -87,7 +93,8 @@ def register(sub) -> None:
     e.add_argument("--rollouts", type=int, default=50, help="roll-outs per repetition (paper: 50)")
     e.add_argument("--repetitions", type=int, default=5, help="repetitions with their own seeds (paper: 5)")
     e.add_argument("--envs", type=int, default=10, help="environments stepped together per worker (paper: 10)")
-    e.add_argument("--workers", type=int, default=2, help="worker processes")
+    e.add_argument("--workers", type=int, default=2, help="worker processes (execution only: a resumed "
+                                                          "evaluation may use another number)")
     e.add_argument("--seed", type=int, default=20_000, help="repetition s uses seeds seed + 1000 s + r")
     e.add_argument("--breakdown", default=None, choices=["shape", "order", "tabletop"])
     e.add_argument("--checkpoint-step", type=int, default=None, help="evaluate the EMA weights of checkpoint step N")
@@ -103,12 +110,15 @@ def register(sub) -> None:
                         "from the last training step, which few steps need")
     e.add_argument("--pose-refine", default="none", choices=["none", "icp"],
                    help="QDP: icp fits the parts' meshes to the cloud from the encoder's estimates "
-                        "(qdp.policies.qdp.refine); none keeps the encoder's estimates (the paper's)")
+                        "(qdp.policies.qdp.refine); none (default) keeps the encoder's estimates: the paper's "
+                        "low level, which this protocol measures (qdp demo and qdp eval-hierarchy default to icp)")
     e.add_argument("--jit", action="store_true",
                    help="QDP: sample with the decoders' U-Nets traced and frozen by TorchScript (faster on a CPU)")
-    e.add_argument("--release-anywhere", action="store_true",
-                   help="QDP: let the insert decoder open the gripper anywhere (default: it keeps the leg "
-                        "until the leg is estimated at the hole)")
+    hold = e.add_mutually_exclusive_group()
+    hold.add_argument("--hold-until-at-hole", dest="hold_until_at_hole", action="store_true", default=True,
+                      help="QDP: the insert decoder keeps the leg until the leg is estimated at the hole (default)")
+    hold.add_argument("--release-anywhere", dest="hold_until_at_hole", action="store_false",
+                      help="QDP: let the insert decoder open the gripper anywhere")
     e.add_argument("--videos", type=int, default=0, help="also record this many roll-outs as MP4")
     e.add_argument("--video-dir", default=None)
     e.add_argument("--out", default=None, help="results JSON (default results/eval/<name>_<furniture>_<randomness>.json)")

@@ -115,8 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--checkpoints", default="checkpoints/qdp_cpu_square_table",
                    help="model folder (encoder/, decoder_<skill>/; bc/ or dp3/ for the baselines)")
     d.add_argument("--pose-refine", default="icp", choices=["icp", "none"],
-                   help="qdp: fit the parts' meshes to the cloud from the encoder's estimates (icp, default) "
-                        "or use the encoder's estimates as they are (none, the paper's low level)")
+                   help="qdp: fit the parts' meshes to the cloud from the encoder's estimates (icp, default, "
+                        "as qdp eval-hierarchy) or use the encoder's estimates as they are (none, the paper's "
+                        "low level and qdp eval's default)")
     d.add_argument("--camera", default="front", help="the planner's camera (also the video's)")
     d.add_argument("--size", default="320x240", help="camera image size WxH (at least 160x120)")
     d.add_argument("--video-every", type=int, default=4, help="render a video frame every N control steps")

@@ -28,16 +28,20 @@ from pathlib import Path
 import numpy as np
 
 from qdp.assembly.skills import Skill
-from qdp.evaluation.episode_log import EpisodeLog, append_record, log_folder, write_results
+from qdp.evaluation.episode_log import HEADER, EpisodeLog, append_record, log_folder, write_results
 from qdp.evaluation.policies import POLICY_KINDS, PolicyChoice, model_folders, policy_factory
 from qdp.evaluation.runner import SKILL_NAMES, default_setup, run_lockstep
 from qdp.assembly.skills import NO_CONTACT, Query
+from qdp.assembly.furniture import FURNITURE
+from qdp.common.checks import Checker
 from qdp.common.files import read_jsonl
 from qdp.common.video import VideoWriter, caption
 from qdp.evaluation.provenance import provenance
 from qdp.evaluation.reports import ROW_KEYS
-from qdp.policies.qdp.refine import refine_config
+from qdp.models.diffusion import SPACINGS
+from qdp.policies.qdp.refine import POSE_REFINE
 from qdp.sim.env import AssemblyEnv
+from qdp.sim.randomness import LEVELS
 
 SCHEMA, SCHEMA_VERSION = "qdp-eval", 1
 POLICIES = POLICY_KINDS
@@ -53,7 +57,9 @@ default one (policy[-breakdown]) and no ``row`` is given; any other name is a ro
 @dataclass
 class EvalConfig:
     policy: str = "qdp"
-    policy_dir: str | None = "runs/qdp_cpu"
+    policy_dir: str | None = "checkpoints/qdp_cpu_square_table"
+    """The model folder (a ``qdp train`` run folder or a shipped ``checkpoints/`` one); unused
+    by the expert. Default: the shipped QDP, as ``qdp eval-hierarchy --checkpoints``."""
     encoder_dir: str | None = None
     name: str | None = None
     label: str | None = None
@@ -62,7 +68,7 @@ class EvalConfig:
     rollouts: int = 50
     repetitions: int = 5
     envs: int = 10
-    workers: int = 1
+    workers: int = 2
     seed: int = 20_000
     breakdown: str | None = None
     checkpoint_step: int | None = None
@@ -74,14 +80,15 @@ class EvalConfig:
     """QDP and QDP-A: DDIM steps per chunk (default: each decoder's ``inference_steps``, 8 in ``cpu``)."""
     timestep_spacing: str | None = None
     """QDP and QDP-A: where the DDIM steps lie (default: each decoder's, ``leading``)."""
-    hold_until_at_hole: bool | None = None
-    """QDP: insert keeps the leg until it is estimated at the hole (None: the runtime's default,
-    on; False: the decoder may let go anywhere, as before that rule)."""
-    jit: bool | None = None
-    """QDP and QDP-A: sample with TorchScript-traced decoders (None/False: eager)."""
+    hold_until_at_hole: bool = True
+    """QDP: insert keeps the leg until it is estimated at the hole (the runtime's default); False:
+    the decoder may let go anywhere, as before that rule (``--release-anywhere``)."""
+    jit: bool = False
+    """QDP and QDP-A: sample with TorchScript-traced decoders (False: eager)."""
     pose_refine: str | None = None
     """QDP: ``"icp"`` refines the encoder's estimates by fitting the parts' meshes to the cloud
-    (:mod:`qdp.policies.qdp.refine`); None keeps the encoder's estimates."""
+    (:mod:`qdp.policies.qdp.refine`); None keeps the encoder's estimates (the paper's low level;
+    ``qdp eval``'s default, while ``qdp demo`` and ``qdp eval-hierarchy`` default to icp)."""
     row: str | None = None
     """The paper's Table 1 row this result fills (a key of :data:`qdp.evaluation.reports.ROWS`:
     ``qdp``, ``qdp_wo_query``, ...; ``qdp report table`` finds rows by it). Default: from the
@@ -89,18 +96,33 @@ class EvalConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.policy not in POLICIES:
-            raise ValueError(f"unknown policy {self.policy!r}; choose one of {list(POLICIES)}")
-        if self.breakdown not in BREAKDOWNS:
-            raise ValueError(f"unknown breakdown {self.breakdown!r}; choose shape, order or tabletop")
-        if self.policy != "expert" and not self.policy_dir:
-            raise ValueError(f"policy {self.policy} needs --policy-dir (a folder written by qdp train)")
-        if self.rollouts < 1 or self.repetitions < 1:
-            raise ValueError("rollouts and repetitions must be at least 1")
-
-        refine_config(self.pose_refine)
-        if self.pose_refine and self.policy != "qdp":
-            raise ValueError(f"pose_refine refines the encoder's estimates: only for policy qdp, not {self.policy}")
+        with Checker(self) as c:
+            c.require("policy", self.policy in POLICIES,
+                      f"{self.policy!r}: unknown policy; choose one of {list(POLICIES)}")
+            c.require("breakdown", self.breakdown in BREAKDOWNS,
+                      f"{self.breakdown!r}: unknown breakdown; choose shape, order or tabletop (or None)")
+            if c.ok("policy"):
+                c.require("policy_dir", self.policy == "expert" or bool(self.policy_dir),
+                          f"is missing: policy {self.policy} needs --policy-dir (a folder written by qdp train)")
+            c.one_of("furniture", FURNITURE)
+            c.one_of("randomness", LEVELS)
+            c.integer("rollouts", 1)
+            c.integer("repetitions", 1)
+            c.integer("envs", 1)
+            c.integer("workers", 1)
+            c.integer("seed", 0)
+            c.integer("checkpoint_step", 0, optional=True)
+            c.integer("encoder_step", 0, optional=True)
+            c.number("kick_speed", 0.0)
+            c.integer("action_steps", 1, optional=True)
+            c.integer("inference_steps", 1, optional=True)
+            c.one_of("timestep_spacing", SPACINGS, optional=True)
+            c.flag("hold_until_at_hole", "jit")
+            c.require("pose_refine", self.pose_refine is None or self.pose_refine in POSE_REFINE,
+                      f"{self.pose_refine!r}: unknown pose_refine; choose icp or None")
+            if c.ok("policy", "pose_refine"):
+                c.require("pose_refine", not self.pose_refine or self.policy == "qdp",
+                          f"refines the encoder's estimates: only for policy qdp, not {self.policy}")
         default_name = self.policy + (f"-{self.breakdown}" if self.breakdown else "")
         if self.row is None and self.name in (None, default_name):
             self.row = DEFAULT_ROWS.get(default_name)
@@ -120,7 +142,7 @@ class EvalConfig:
                             encoder_step=self.encoder_step, pose_refine=self.pose_refine,
                             action_steps=self.action_steps, inference_steps=self.inference_steps,
                             timestep_spacing=self.timestep_spacing, hold_until_at_hole=self.hold_until_at_hole,
-                            jit=bool(self.jit), seed=self.seed)
+                            jit=self.jit, seed=self.seed)
 
 
 # ------------------------------------------------------------------ policies
@@ -314,12 +336,28 @@ LOG_IGNORE = ("envs", "workers", "name", "label", "row", "policy_dir", "encoder_
 (a row's name and label only present it: renaming a row resumes its episodes) and the model
 folders' paths (the models' checksums in the provenance decide, wherever the folders lie)."""
 
+LOG_LEGACY = {"hold_until_at_hole": True, "jit": False}
+"""Fields that were tri-state (None: the runtime's default) before they became plain bools, with
+the value None stood for: a log whose header holds None for one (or lacks it, being older still)
+was run with that value, so it resumes under it and only under it."""
+
+
+def _legacy_ignore(folder: Path, cfg: EvalConfig) -> tuple[str, ...]:
+    """The :data:`LOG_LEGACY` fields an existing log at ``folder`` records as None (or lacks)
+    where ``cfg`` asks for the value None meant: equal, so not compared."""
+    try:
+        theirs = json.loads((Path(folder) / HEADER).read_text()).get("config") or {}
+    except (OSError, ValueError, AttributeError):
+        return ()  # no log yet (or not one of ours): EpisodeLog.open decides
+    return tuple(k for k, meant in LOG_LEGACY.items() if theirs.get(k) is None and getattr(cfg, k) == meant)
+
 
 def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation of one row and write its results JSON to ``out``."""
     out = Path(out)
     prov = provenance(model_folders(cfg.policy_choice()))  # also: a missing model fails here, not in a worker
-    log = EpisodeLog.open(log_folder(out), "qdp-eval", asdict(cfg), prov, ignore=LOG_IGNORE)
+    folder = log_folder(out)
+    log = EpisodeLog.open(folder, "qdp-eval", asdict(cfg), prov, ignore=LOG_IGNORE + _legacy_ignore(folder, cfg))
     done = {(e["repetition"], e["seed"]) for e in log.records()}
     todo = [x for x in cfg.seeds() if x not in done]
     t0 = time.perf_counter()
