@@ -137,6 +137,7 @@ ROWS = [
     (("collect-states",), "seed", _states, "seed", _identity),
     (("collect-states",), "envs", _states, "envs", _identity),
     (("collect-states",), "workers", _states, "workers", _identity),
+    (("collect-states",), "chunk", _states, "chunk", _identity),
 ]
 
 
@@ -298,6 +299,39 @@ def test_eval_config_lists_every_bad_field_at_once():
     with pytest.raises(ValueError) as e:
         EvalConfig(envs=0, seed=-3, furniture="chair")
     assert all(f in str(e.value) for f in ("envs", "seed", "furniture"))
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(furniture="chair"), r"furniture 'chair' is not one of"),
+    (dict(randomness="none"), r"randomness 'none' is not one of"),
+    (dict(episodes=0), r"episodes must be an integer >= 1, got 0"),
+    (dict(workers=0), r"workers must be an integer >= 1, got 0"),
+    (dict(seed=-1), r"seed must be an integer >= 0, got -1"),
+])
+def test_collect_config_names_the_bad_field(kw, message):
+    from qdp.data.collect import CollectConfig
+
+    with pytest.raises(ValueError, match=r"^CollectConfig: " + message):
+        CollectConfig(**kw)
+
+
+def test_collect_jitter_must_not_be_negative():
+    from qdp.data.collect import JitterConfig
+
+    with pytest.raises(ValueError, match=r"^JitterConfig: pos must be a number >= 0.0, got -0.001; yaw"):
+        JitterConfig(pos=-0.001, yaw=-0.1)
+    assert JitterConfig(pos=0.0, yaw=0.0).pos == 0.0  # no jitter is a jitter
+
+
+def test_collect_states_needs_a_policy_folder():
+    from qdp.evaluation.onpolicy import StateCollectConfig
+
+    assert next(f for f in fields(StateCollectConfig) if f.name == "policy_dir").default is MISSING
+    assert _action(_sub(build_parser(), "collect-states"), "policy_dir").required
+    with pytest.raises(TypeError):
+        StateCollectConfig()
+    with pytest.raises(ValueError, match=r"^StateCollectConfig: policy_dir must name a folder.*chunk must be"):
+        StateCollectConfig(policy_dir="", chunk=0)
 
 
 def test_an_eval_log_of_the_tri_state_days_resumes_under_what_none_meant(tmp_path):

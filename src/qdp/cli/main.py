@@ -81,7 +81,7 @@ def _cmd_collect_states(args: argparse.Namespace) -> int:
 
     cfg = StateCollectConfig(policy_dir=args.policy_dir, encoder_dir=args.encoder_dir, furniture=args.furniture,
                              randomness=args.randomness, episodes=args.episodes, seed=args.seed, envs=args.envs,
-                             workers=args.workers, expert_prefix=not args.no_expert_prefix)
+                             workers=args.workers, chunk=args.chunk, expert_prefix=not args.no_expert_prefix)
     summary = collect_states(cfg, args.out, progress=not args.quiet)
     print(json.dumps(summary, indent=2))
     return 0
@@ -150,6 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
     cs.add_argument("--seed", type=int, default=30000, help="first seed (keep apart from evaluation seeds, 20000+)")
     cs.add_argument("--envs", type=int, default=5, help="environments per worker, batched inference")
     cs.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    cs.add_argument("--chunk", type=int, default=10,
+                    help="episodes a worker rolls out at a time, stored together when it returns (a kill loses the "
+                         "chunks in flight); each chunk's policy draws its noise from its first seed")
     cs.add_argument("--no-expert-prefix", action="store_true",
                     help="the learned policy runs every episode from the start (default: the scripted expert "
                          "first executes a random number of the episode's queries)")

@@ -25,12 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
+from qdp.assembly.furniture import FURNITURE
 from qdp.assembly.transforms import mat_from_rot6d, mat_to_quat, quat_to_mat
+from qdp.common.checks import Checker
 from qdp.data.store import DemoStore, DemoWriter, check_out_path
 from qdp.evaluation.rollout import run_task
 from qdp.expert.config import EXPERT_VERSION
 from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
 from qdp.sim.env import AssemblyEnv
+from qdp.sim.randomness import LEVELS
 
 
 @dataclass(frozen=True)
@@ -41,9 +44,18 @@ class JitterConfig:
     yaw: float = float(np.deg2rad(0.5))  # rad
     enabled: bool = True
 
+    def __post_init__(self):
+        with Checker(self) as c:
+            c.number("pos", 0.0)
+            c.number("yaw", 0.0)
+            c.flag("enabled")
+
 
 @dataclass(frozen=True)
 class CollectConfig:
+    """A collection: ``episodes`` kept episodes of ``furniture`` at ``randomness``, from seed
+    ``seed`` on (episode ``k``: ``seed + k``), by ``workers`` processes."""
+
     furniture: str = "square_table"
     randomness: str = "med"
     episodes: int = 300
@@ -52,6 +64,17 @@ class CollectConfig:
     keep_failed: bool = False
     jitter: JitterConfig = JitterConfig()
     robot: str = "panda"
+
+    def __post_init__(self):
+        with Checker(self) as c:
+            c.one_of("furniture", FURNITURE)
+            c.one_of("randomness", LEVELS)
+            c.integer("episodes", 1)
+            c.integer("seed", 0)
+            c.integer("workers", 1)
+            c.flag("keep_failed")
+            c.require("jitter", isinstance(self.jitter, JitterConfig),
+                      f"must be a JitterConfig, got {type(self.jitter).__name__}")
 
 
 _ENV_CACHE: dict = {}

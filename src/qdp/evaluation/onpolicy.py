@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from qdp.assembly.furniture import get_furniture
+from qdp.assembly.furniture import FURNITURE, get_furniture
+from qdp.common.checks import Checker
 from qdp.data.collect import append_row, empty_rows
 from qdp.data.sources import ONPOLICY_SOURCE
 from qdp.data.store import DemoStore, DemoWriter, StoreError
@@ -40,6 +41,7 @@ from qdp.evaluation.lockstep import default_setup, run_lockstep
 from qdp.evaluation.rollout import run_task
 from qdp.expert.policy import ExpertPolicy
 from qdp.sim.env import AssemblyEnv
+from qdp.sim.randomness import LEVELS
 
 
 @dataclass(frozen=True)
@@ -50,10 +52,12 @@ class StateCollectConfig:
     ``encoder_dir``: take the encoder from this folder instead (a later aggregation round).
     ``episodes`` start at seed ``seed`` (keep them apart from evaluation seeds, 20000+).
     ``envs`` environments per worker are stepped in lockstep (batched inference); ``chunk``
-    episodes go to a worker at a time and are stored together when it returns.
+    episodes go to a worker at a time and are stored together when it returns (a kill loses
+    the chunks in flight). Each chunk's policy draws its noise from the chunk's first seed, so
+    another ``chunk`` collects other on-policy states (the same seeds, layouts and expert prefixes).
     """
 
-    policy_dir: str = "runs/qdp_sq"
+    policy_dir: str
     encoder_dir: str | None = None
     furniture: str = "one_leg"
     randomness: str = "med"
@@ -65,8 +69,15 @@ class StateCollectConfig:
     expert_prefix: bool = True
 
     def __post_init__(self):
-        if self.episodes < 1 or self.envs < 1 or self.workers < 1 or self.chunk < 1:
-            raise ValueError("episodes, envs, workers and chunk must be at least 1")
+        with Checker(self) as c:
+            c.require("policy_dir", isinstance(self.policy_dir, str) and bool(self.policy_dir),
+                      f"must name a folder of qdp train (--policy-dir), got {self.policy_dir!r}")
+            c.one_of("furniture", FURNITURE)
+            c.one_of("randomness", LEVELS)
+            for name in ("episodes", "envs", "workers", "chunk"):
+                c.integer(name, 1)
+            c.integer("seed", 0)
+            c.flag("expert_prefix")
 
     def identity(self) -> dict:
         """What a store records of its collection; resuming needs the same."""
