@@ -13,7 +13,7 @@ from qdp.policies.cloud_data import CloudChunkDataset
 from qdp.policies.dp3.modeling import DP3_PRESETS, Dp3Model
 from qdp.policies.qdp.datasets import store_furniture
 from qdp.policies.qdp.train import _split
-from qdp.training.loop import TrainResult, train
+from qdp.training.loop import TrainResult, seed_everything, train
 
 
 def presets(kind: str) -> dict:
@@ -35,6 +35,8 @@ def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg
     train_ds = CloudChunkDataset(store, comp, episodes=tr, augment=CloudAugment(), seed=tcfg.seed, **kw)
     val_ds = CloudChunkDataset(store, comp, episodes=va, seed=tcfg.seed + 1, **kw) if va.any() else None
     cls = {"bc": BcModel, "dp3": Dp3Model}[kind]
-    model = cls(cfg, train_ds.fit_normalizers(seed=tcfg.seed))
+    normalizers = train_ds.fit_normalizers(seed=tcfg.seed)
+    seed_everything(tcfg.seed)  # the initial weights: a function of the seed, not of what ran before
+    model = cls(cfg, normalizers)
     meta = {"furniture": spec.name, "store": str(store_path), "store_episodes": store.n_episodes, "cloud": "synthetic"}
     return train(model, train_ds, val_ds, tcfg, out, resume=resume, progress=progress, extra_meta=meta)

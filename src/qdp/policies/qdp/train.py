@@ -19,7 +19,7 @@ from qdp.policies.qdp.decoder import SkillDecoder
 from qdp.policies.qdp.encoder import QueryCentricEncoder
 from qdp.policies.registry import load_model
 from qdp.training.config import TrainConfig
-from qdp.training.loop import TrainResult, train
+from qdp.training.loop import TrainResult, seed_everything, train
 
 
 def _split(store: DemoStore, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -105,6 +105,7 @@ def train_encoder(store_path: str | Path, out: str | Path, cfg: EncoderConfig, t
         train_ds = ConcatDataset([train_ds, Repeated(extra, n_extra)])
         if ex_val:
             val_ds = ConcatDataset(([val_ds] if val_ds is not None else []) + ex_val)
+    seed_everything(tcfg.seed)  # the initial weights: a function of the seed, not of what ran before
     model = QueryCentricEncoder(cfg, len(Skill), spec.n_parts, spec.n_contacts, normalizers)
     if init_model is not None:
         model.load_state_dict(init_model.state_dict())
@@ -125,7 +126,9 @@ def train_decoder(store_path: str | Path, skill: str | int, out: str | Path, cfg
               rotation=cfg.rotation, cap=cfg.screw_cap if sk == Skill.SCREW else None)
     train_ds = DecoderDataset(store, sk, episodes=tr, **kw)
     val_ds = DecoderDataset(store, sk, episodes=va, **kw) if va.any() else None
-    model = SkillDecoder(cfg, int(sk), train_ds.fit_normalizers(cfg))
+    normalizers = train_ds.fit_normalizers(cfg)
+    seed_everything(tcfg.seed)  # the initial weights: a function of the seed, not of what ran before
+    model = SkillDecoder(cfg, int(sk), normalizers)
     meta = {"furniture": spec.name, "store": str(store_path), "store_episodes": store.n_episodes,
             "skill_name": sk.name.lower(), "train_windows": len(train_ds)}
     return train(model, train_ds, val_ds, tcfg, out, resume=resume, progress=progress, extra_meta=meta)
