@@ -156,8 +156,10 @@ def reference(recorded, tmp_path_factory):
 
 # the writes of: creating the store, the first episode, the rejected attempt, the second episode
 # (which crosses a chunk boundary and rewrites the chunk it shares with the first)
-PHASES = [pytest.param(0, id="create"), pytest.param(1, id="episode-1", marks=pytest.mark.slow),
-          pytest.param(2, id="rejected-attempt"), pytest.param(3, id="episode-2")]
+# the fast lane keeps one phase (the rejected attempt: a commit between two episodes, a few seconds);
+# the others sweep many more kill points (the second episode: about 45 s on a loaded 2-core machine)
+PHASES = [pytest.param(0, id="create", marks=pytest.mark.slow), pytest.param(1, id="episode-1", marks=pytest.mark.slow),
+          pytest.param(2, id="rejected-attempt"), pytest.param(3, id="episode-2", marks=pytest.mark.slow)]
 
 
 @pytest.mark.parametrize("phase", PHASES)

@@ -19,6 +19,9 @@ def expert_eval(tmp_path_factory):
     return out, evaluate(_cfg(), out, progress=False)
 
 
+# slow: the module's expert fixture runs four episodes; the fast lane runs evaluate() end to end in the
+# order breakdown's one episode and checks the log's resume rules in tests/evaluation/test_episode_log.py
+@pytest.mark.slow
 def test_expert_rows_have_the_schema_and_chained_rates(expert_eval):
     out, res = expert_eval
     assert json.loads(out.read_text()) == res
@@ -42,6 +45,7 @@ def test_expert_rows_have_the_schema_and_chained_rates(expert_eval):
     assert res["row"] is None  # the expert is no row of the paper's table
 
 
+@pytest.mark.slow
 def test_interrupted_evaluation_resumes_without_rerunning_recorded_episodes(expert_eval, tmp_path):
     src, full = expert_eval
     out = tmp_path / "expert.json"
@@ -57,12 +61,14 @@ def test_interrupted_evaluation_resumes_without_rerunning_recorded_episodes(expe
     assert res["per_skill"] == full["per_skill"] and res["task_success"] == full["task_success"]
 
 
+@pytest.mark.slow
 def test_another_configuration_in_the_same_folder_is_refused(expert_eval):
     out, _ = expert_eval
     with pytest.raises(ValueError, match="another evaluation: configuration randomness = 'low' there, 'med' now"):
         evaluate(_cfg(randomness="med"), out, progress=False)
 
 
+@pytest.mark.slow
 def test_renaming_a_row_resumes_its_episodes(expert_eval, tmp_path):
     import shutil
 
@@ -90,6 +96,8 @@ def test_order_breakdown_starts_with_three_legs_in_and_skips_stabilize(tmp_path)
     assert [o["skill"] for o in ep["outcomes"]][0] == "grasp"
 
 
+# slow: trains the tiny models again; tiny_policy's runtime tests (test_qdp_runtime) are the fast QDP path
+@pytest.mark.slow
 def test_learned_policies_run_through_the_harness_with_diagnostics(small_store, tmp_path):
     """QDP (estimated states) and QDP-A rows from tiny models: results are JSON, failures carry a cause."""
     from qdp.policies.qdp.config import get_preset
@@ -115,6 +123,8 @@ def test_learned_policies_run_through_the_harness_with_diagnostics(small_store, 
                 assert o["est_error_mm"] is None
 
 
+# slow: an expert episode for a diagnostics helper; the runner's step hook is tested fast in test_runner
+@pytest.mark.slow
 def test_run_rollouts_feeds_every_step_to_the_hook_and_writes_nothing(tmp_path, monkeypatch):
     from qdp.evaluation.harness import run_rollouts
 
