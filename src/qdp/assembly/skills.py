@@ -35,6 +35,10 @@ class Skill(IntEnum):
         return cls(int(value))
 
 
+SKILL_NAMES: tuple[str, ...] = tuple(s.name.lower() for s in Skill)
+"""The skills' names in execution order (``"stabilize", "grasp", "insert", "screw"``), as configs,
+prompts and stored records spell them."""
+
 SKILL_TIMEOUTS: dict[Skill, int] = {Skill.STABILIZE: 300, Skill.GRASP: 150, Skill.INSERT: 150, Skill.SCREW: 450}
 """Control-step budget per skill (10 Hz): a skill still running after this many steps is ended
 and judged (every evaluation; QDP's own terminal check gives up at the same count)."""

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from qdp.assembly.skills import SKILL_NAMES
 from qdp.assembly.transforms import mat_to_quat
 from qdp.common.video import VideoWriter, caption
 from qdp.data.store import DemoStore
@@ -31,7 +32,7 @@ def replay_episode(store_path: str | Path, episode: int, camera: str = "front", 
     out = Path(out) if out else Path(str(store.path).rstrip("/") + f"_ep{episode}_{camera}.mp4")
     writer = VideoWriter(out, fps=int(store.attrs.get("control_hz", 10))) if video else None
     pos_err = quat_err = 0.0
-    names = ["stabilize", "grasp", "insert", "screw"]
+    names = SKILL_NAMES
     try:
         for t in range(len(states)):
             env.set_state(states[t])

@@ -19,7 +19,9 @@ import json
 import re
 from dataclasses import dataclass, field
 
-SKILLS = ("stabilize", "grasp", "insert", "screw")
+from qdp.assembly.skills import SKILL_NAMES
+
+SKILLS = SKILL_NAMES
 ACTIONS = SKILLS + ("done",)
 STATES = ("in_corner", "out_of_corner", "on_table", "held", "inserted", "screwed", "unknown")
 MAX_TEXT = 2000

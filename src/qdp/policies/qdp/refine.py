@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind
-from qdp.assembly.skills import Skill
+from qdp.assembly.skills import SKILL_NAMES, Skill
 from qdp.assembly.transforms import mat_to_quat, quat_to_mat
 from qdp.perception.registration import DEFAULT_RADII, SurfaceGrid, icp_grid, rot_about
 from qdp.perception.hand import gripper_geometry
@@ -69,7 +69,7 @@ class RefineConfig:
     min_inliers: int = 20
     parts: bool = True
     contacts: bool = True
-    skills: tuple[str, ...] = field(default=("stabilize", "grasp", "insert", "screw"))
+    skills: tuple[str, ...] = field(default=SKILL_NAMES)
 
 
 POSE_REFINE = ("icp",)
