@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from qdp.assembly import NO_CONTACT, Query, Skill, square_table
+from qdp.assembly.transforms import wrap_angle
 from qdp.assembly.predicates import skill_succeeded
 from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
 from qdp.policies.base import Policy
@@ -157,3 +158,61 @@ def test_screw_runs_until_the_leg_is_seated_not_just_inside_the_tolerance():
         state.part_poses[leg][:3, :3] = seated[:3, :3] @ rot_y(np.deg2rad(turn_deg))
         assert P.is_assembled(spec, state, leg, hole)  # 15 degrees is inside FurnitureBench's 20
         assert (P.seated_alignment(spec, state, leg, hole) >= ScrewTuning().seated_cos) == tight
+
+
+def test_screw_splits_a_wrist_turn_past_half_a_turn_so_it_goes_the_chosen_way():
+    """A grasp yaw 180 degrees away (wrist joint 7 near its limit after the insertion) must be
+    reached by turning the way the joint-limit check chose, not the short way round into the
+    limit (seed 1 of square_table low before the fix: the hand stopped short, the screw turn
+    then went the unscrewing way and the leg came out past the thread's start)."""
+    from qdp.assembly.transforms import mat_to_quat, quat_to_mat, rot_z, yaw_of
+    from qdp.expert.config import ExpertConfig
+    from qdp.expert.machine import R_DOWN
+    from qdp.expert.screw import Screw
+
+    spec, cfg = square_table(), ExpertConfig()
+    m = Screw(spec, spec.part_id("leg2"), spec.contact_id("hole1"), cfg, np.random.default_rng(0))
+    yaw_now = np.deg2rad(-156.8)
+    obs = {"robot": {"ee_quat": mat_to_quat(rot_z(yaw_now) @ R_DOWN)}}
+    target = yaw_now + np.deg2rad(180.5)  # the turn the joint-limit check asks for: +180.5 degrees
+    m._enter(Screw.Phase.APPROACH, np.zeros(3), m._yaw_goal(obs, target), -1.0, timeout=30)
+    m.cmd_pos, m.cmd_R = np.zeros(3), rot_z(yaw_now) @ R_DOWN
+    yaws = [yaw_now]
+    for _ in range(20):
+        m._advance_yaw()
+        m._command(obs)
+        yaws.append(yaws[-1] + float(wrap_angle(yaw_of(m.cmd_R @ R_DOWN.T) - yaws[-1])))
+    assert np.all(np.diff(yaws) >= -1e-9), np.rad2deg(yaws)  # never the other way round
+    assert abs(yaws[-1] - target) < 1e-6
+    # a turn within max_direct_turn is commanded directly, as before
+    R = m._yaw_goal(obs, yaw_now + np.deg2rad(95.0))
+    assert m._yaw_final is None and abs(wrap_angle(yaw_of(R @ R_DOWN.T) - yaw_now - np.deg2rad(95.0))) < 1e-9
+    assert np.allclose(quat_to_mat(obs["robot"]["ee_quat"]), rot_z(yaw_now) @ R_DOWN)
+
+
+@pytest.mark.slow
+def test_expert_screws_a_second_square_table_leg_with_the_wrist_near_its_limit():
+    """square_table low, seed 1: the second leg's insertion leaves wrist joint 7 at 2.86 rad
+    (limit 2.90), so its screw must first turn the wrist ~180 degrees back. Under the honest
+    thread (qdp-mujoco-2) the screw failed there (the leg turned out and disengaged); it must
+    seat both legs, the first staying assembled, without a leg ever coming out of its thread."""
+    from qdp.assembly.predicates import is_assembled, scene_state_from_obs
+
+    env = AssemblyEnv(furniture="square_table", randomness="low")
+    try:
+        seed = 1
+        obs, _ = env.reset(seed=seed)
+        spec = env.furniture
+        order = random_assembly_order(spec, np.random.default_rng(seed), parts=obs["parts"])
+        policy = ExpertPolicy(spec, seed=seed)
+        queries = task_queries(spec, order[:2])
+        released = []
+        res, obs = run_task(env, policy, queries, seed=seed, order=order[:2], obs=obs,
+                            on_step=lambda o, a, q, first: released.extend(env.unwrapped.sim.released))
+        assert [o.success for o in res.outcomes] == [True] * 7, res
+        assert released == []
+        st = scene_state_from_obs(obs)
+        for leg, hole in order[:2]:
+            assert is_assembled(spec, st, leg, hole)
+    finally:
+        env.close()

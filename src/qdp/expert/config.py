@@ -12,9 +12,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-EXPERT_VERSION = 2
-"""Bumped when the expert's behaviour changes; recorded in every demonstration store. 2: grasp
-yaw from the fingers' swept footprint, screw until seated (1: stores before versions were kept)."""
+EXPERT_VERSION = 3
+"""Bumped when the expert's behaviour changes; recorded in every demonstration store. 3: the
+screw's wrist turn to a grasp yaw more than ``ScrewTuning.max_direct_turn`` away goes in two
+halves, the way the joint-limit check chose. 2: grasp yaw from the fingers' swept footprint,
+screw until seated (1: stores before versions were kept)."""
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,7 @@ class ScrewTuning:
     q7_limit: float = 2.75  # rad, a margin inside the Panda's +-2.8973
     pad_clearance: float = 0.006  # m, pads kept above the tabletop's face (else the turn drags it)
     seated_deg: float = 8.0  # screwed tight: within this of the seated orientation
+    max_direct_turn: float = float(np.deg2rad(150.0))  # rad, larger wrist turns to the grasp yaw go in two halves
 
     @property
     def seated_cos(self) -> float:

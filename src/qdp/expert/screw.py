@@ -26,6 +26,8 @@ class Screw(SkillMachine):
         BACK_OFF = auto()
         DONE = auto()
 
+    _yaw_final: float | None = None  # a split wrist turn's final yaw, while its halfway yaw is the goal
+
     def _screw_point(self, obs) -> np.ndarray:
         """The grasp point, raised where needed so the pads stay clear of the tabletop as the
         leg sinks."""
@@ -36,7 +38,11 @@ class Screw(SkillMachine):
         return g
 
     def _screw_yaw(self, obs) -> float:
-        """Grasp yaw whose turn keeps wrist joint 7 inside its range (yaw = const - q7)."""
+        """Grasp yaw whose turn keeps wrist joint 7 inside its range (yaw = const - q7).
+
+        The yaw is unwrapped: ``yaw - yaw_now`` is the turn the wrist must make to get there,
+        which may exceed half a turn (wrist 7 near a limit after the insertion); see
+        :meth:`_yaw_goal`."""
         T = pose_of(obs["parts"][self.part])
         yaw_now = yaw_of(quat_to_mat(obs["robot"]["ee_quat"]) @ R_DOWN.T)
         q7 = float(obs["robot"]["joint_pos"][-1])
@@ -49,6 +55,34 @@ class Screw(SkillMachine):
             if abs(q7_at) < self.cfg.screw.q7_limit and abs(q7_after) < self.cfg.screw.q7_limit:
                 options.append((abs(yaw - yaw_now), yaw))
         return float(min(options)[1]) if options else float(yaw_now + wrap_angle(leg_yaw - yaw_now, np.pi / 2))
+
+    def _yaw_goal(self, obs, yaw: float) -> np.ndarray:
+        """Goal rotation for grasp yaw ``yaw`` (unwrapped, from :meth:`_screw_yaw`).
+
+        Commands rotate towards a goal the short way. A wrist turn of more than
+        ``ScrewTuning.max_direct_turn`` (it can reach 180 degrees and beyond when wrist joint 7
+        sits near its limit) would then go the wrong way round, into the limit: the hand stops
+        short, and the next screw turn, aimed from the yaw it never reached, turns the leg
+        *out* -- under a thread that honestly unscrews, out past the thread's start. Such a turn
+        is split: the goal is the halfway yaw first and the final one once the command has
+        passed it (:meth:`_advance_yaw`)."""
+        yaw_now = yaw_of(quat_to_mat(obs["robot"]["ee_quat"]) @ R_DOWN.T)
+        d = yaw - yaw_now
+        self._yaw_final = None
+        if abs(d) > self.cfg.screw.max_direct_turn:
+            self._yaw_final = yaw
+            yaw = yaw_now + d / 2.0
+        return rot_z(yaw) @ R_DOWN
+
+    def _advance_yaw(self) -> None:
+        """Switch a split wrist turn's goal to its final yaw once the command reaches the
+        halfway yaw (see :meth:`_yaw_goal`)."""
+        if self._yaw_final is None or self.cmd_R is None or self.goal is None:
+            return
+        E = self.goal.R @ self.cmd_R.T
+        if np.arccos(np.clip((np.trace(E) - 1.0) / 2.0, -1.0, 1.0)) <= self.cfg.max_turn:
+            self.goal.R = rot_z(self._yaw_final) @ R_DOWN
+            self._yaw_final = None
 
     def _assembled(self, obs) -> bool:
         """Screwed *tight*: inside the assembly tolerance and turned to within 8 degrees of
@@ -66,13 +100,18 @@ class Screw(SkillMachine):
         if self.phase is None:
             self._yaw = self._screw_yaw(obs)
             g = self._screw_point(obs)
-            self._enter(Ph.APPROACH, g + [0, 0, c.approach_above], rot_z(self._yaw) @ R_DOWN, -1.0, timeout=c.approach_timeout)
+            self._enter(Ph.APPROACH, g + [0, 0, c.approach_above], self._yaw_goal(obs, self._yaw), -1.0,
+                        timeout=c.approach_timeout)
             return
+        if self.phase in (Ph.APPROACH, Ph.DESCEND):
+            self._advance_yaw()
         if self.phase in (Ph.OPEN, Ph.RAISE, Ph.APPROACH) and self._assembled(obs):
             self._enter(Ph.BACK_OFF, ee + [0, 0, c.back_off], R_now, -1.0, timeout=c.back_off_timeout)
             return
         if self.phase == Ph.APPROACH and self._phase_over(obs):
-            self._enter(Ph.DESCEND, self._screw_point(obs), self.goal.R, -1.0, timeout=c.descend_timeout,
+            R_goal = self.goal.R if self._yaw_final is None else rot_z(self._yaw_final) @ R_DOWN
+            self._yaw_final = None
+            self._enter(Ph.DESCEND, self._screw_point(obs), R_goal, -1.0, timeout=c.descend_timeout,
                         threshold=c.descend_threshold)
         elif self.phase == Ph.DESCEND and self._phase_over(obs):
             self._enter(Ph.CLOSE, self._screw_point(obs), self.goal.R, 1.0, timeout=c.close_steps, threshold=0.0)
@@ -98,7 +137,7 @@ class Screw(SkillMachine):
                 return
             self._yaw = self._screw_yaw(obs)
             g = self._screw_point(obs)
-            self._enter(Ph.APPROACH, g + [0, 0, c.reapproach_above], rot_z(self._yaw) @ R_DOWN, -1.0,
+            self._enter(Ph.APPROACH, g + [0, 0, c.reapproach_above], self._yaw_goal(obs, self._yaw), -1.0,
                         timeout=c.reapproach_timeout)
         elif self.phase == Ph.BACK_OFF and self._phase_over(obs):
             self._enter(Ph.DONE, ee, R_now, -1.0)
