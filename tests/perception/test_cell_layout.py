@@ -1,29 +1,9 @@
-"""Perception reads the cell's layout and the shape variants from assembly, below the simulator.
-
-Until sim/scene.py imports them from qdp.assembly (its owner's change), the simulator keeps its
-own copies; these tests keep the two equal.
-"""
+"""The cell's layout and the shape variants live in assembly, below both the simulator and perception."""
 
 import numpy as np
 
-from qdp.assembly import cell, shapes
+from qdp.assembly import shapes
 from qdp.assembly.furniture import get_furniture
-
-
-def test_workspace_and_fixture_are_the_simulators():
-    from qdp.sim import scene
-
-    assert (cell.TAG_ORIGIN_X, cell.WORKSPACE_X, cell.WORKSPACE_Y) == \
-        (scene.TAG_ORIGIN_X, scene.WORKSPACE_X, scene.WORKSPACE_Y)
-    assert vars(cell.FixtureSpec()) == vars(scene.FixtureSpec())
-
-
-def test_leg_body_span_is_the_simulators():
-    from qdp.sim import scene
-
-    for name in ("square_table", "one_leg"):
-        spec = get_furniture(name)
-        assert shapes.leg_body_span(spec) == scene.leg_body_span(spec)
 
 
 def test_twisted_leg_turns_its_top_and_keeps_its_bottom(tmp_path, monkeypatch):

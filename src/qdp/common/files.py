@@ -18,6 +18,15 @@ from typing import Iterator
 TMP_MARK = ".tmp-"
 
 
+def fsync_file(path: str | Path) -> None:
+    """Flush a written file's contents to disk."""
+    fd = os.open(str(path), os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def fsync_dir(folder: str | Path) -> None:
     """Make a rename or a new file in ``folder`` durable (no-op where the OS cannot open folders)."""
     try:

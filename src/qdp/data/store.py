@@ -46,7 +46,7 @@ from typing import Any, Callable
 import numpy as np
 
 from qdp import SIM_VERSION, __version__
-from qdp.common.files import TMP_MARK, atomic_path, fsync_dir
+from qdp.common.files import TMP_MARK, atomic_path, fsync_dir, fsync_file
 
 SCHEMA = "qdp.demonstrations"
 SCHEMA_VERSION = 2
@@ -571,7 +571,7 @@ class DemoWriter:
         if self.durable:
             for f in tmp.rglob("*"):
                 if f.is_file():
-                    _fsync_file(f)
+                    fsync_file(f)
             for d in [tmp, *[d for d in tmp.rglob("*") if d.is_dir()]]:
                 fsync_dir(d)
 
@@ -705,7 +705,7 @@ class DemoWriter:
         if self.durable:
             for f in sorted(log["written"]):
                 if f.is_file():
-                    _fsync_file(f)
+                    fsync_file(f)
             for d in sorted(log["folders"]):
                 fsync_dir(d)
         log["written"].clear()
@@ -728,14 +728,6 @@ class DemoWriter:
 def _reopen(root, names: list[str]) -> dict:
     zarr = _import_zarr()
     return {n: zarr.Array(a) for n, a in zip(names, _gather([root._async_group.getitem(n) for n in names]))}
-
-
-def _fsync_file(path: Path) -> None:
-    fd = os.open(str(path), os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _remove_stale_creations(parent: Path, name: str) -> None:

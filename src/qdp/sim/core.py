@@ -18,7 +18,8 @@ from qdp.assembly.predicates import SceneState, _symmetric_rotations
 from qdp.assembly.transforms import make_pose, mat_to_quat, pose_inv, rot_x, rot_z
 from qdp.sim.controller import OSCGains, OperationalSpaceController
 from qdp.sim.robots import RobotSpec, get_robot
-from qdp.sim.scene import FixtureSpec, build_scene_xml
+from qdp.assembly.cell import FixtureSpec
+from qdp.sim.scene import build_scene_xml
 from qdp.sim.thread import Threads, _body_pose
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec
-from qdp.sim.scene import WORKSPACE_X, WORKSPACE_Y, FixtureSpec
+from qdp.assembly.cell import WORKSPACE_X, WORKSPACE_Y, FixtureSpec
 
 
 @dataclass(frozen=True)

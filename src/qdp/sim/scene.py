@@ -31,26 +31,11 @@ import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind
 from qdp.assembly.transforms import mat_to_quat
+from qdp.assembly.cell import FixtureSpec
+from qdp.assembly.shapes import leg_body_span
 from qdp.sim.thread import THREAD_FRICTION
 from qdp.sim.robots import ENGAGED_BIT, FOOT_BIT, PART_BIT, PEG_BIT, ROBOT_BIT, WORLD_BIT, RobotSpec
 from qdp.sim.shapes import TWIST_ANGLE, variant_mesh
-
-TAG_ORIGIN_X = 0.3015
-WORKSPACE_X = (TAG_ORIGIN_X + 0.07, TAG_ORIGIN_X + 0.37)
-WORKSPACE_Y = (-0.21, 0.21)
-
-
-@dataclass(frozen=True)
-class FixtureSpec:
-    """The corner the tabletop is pushed into. ``corner`` is the inner corner (x, y), m;
-    the front wall's inner face is at x = corner[0], the side wall's at y = corner[1]."""
-
-    corner: tuple[float, float] = (0.65275, 0.16125)
-    height: float = 0.030
-    thickness: float = 0.02
-    front_length: float = 0.34
-    side_length: float = 0.20
-
 
 @dataclass(frozen=True)
 class CameraSpec:
@@ -180,13 +165,6 @@ def _tabletop_xml(spec: FurnitureSpec, i: int, mesh_name: str) -> str:
 def _peg_end_offset(spec: FurnitureSpec) -> float:
     """Distance (m) from a leg's frame origin to its peg end along -y (0.05625 for square_table)."""
     return spec.peg_end_offset
-
-
-def leg_body_span(spec: FurnitureSpec) -> tuple[float, float]:
-    """Leg-frame y (m) of the bottom (just above the peg's shoulder) and top of a leg's body."""
-    leg = next(p for p in spec.parts if p.kind == PartKind.LEG)
-    bottom = -_peg_end_offset(spec) + spec.thread.peg_length + 0.0005
-    return bottom, leg.bbox_center[1] + leg.half_extents[1]
 
 
 def _leg_xml(spec: FurnitureSpec, i: int, mesh_name: str, variant: str = "nominal") -> str:

@@ -32,7 +32,7 @@ from typing import Any, Callable
 
 import torch
 
-from qdp.common.files import fsync_dir
+from qdp.common.files import fsync_dir, fsync_file
 
 CHECKPOINT_SCHEMA = 1
 
@@ -78,14 +78,6 @@ def recover(path: str | Path) -> None:
     if not path.exists() and (old / "meta.json").is_file():
         os.rename(old, path)
         fsync_dir(path.parent)
-
-
-def _fsync(f: Path) -> None:
-    fd = os.open(str(f), os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class CheckpointError(RuntimeError):
@@ -137,7 +129,7 @@ def save_checkpoint(path: str | Path, meta: dict[str, Any], model: dict[str, tor
     for name, tensors in files:
         _fire("write", tmp / name)
         save_file(tensors, str(tmp / name))
-        _fsync(tmp / name)
+        fsync_file(tmp / name)
     _fire("write", tmp / "meta.json")
     with open(tmp / "meta.json", "w") as f:  # last: a folder with meta.json is whole
         json.dump(meta, f, indent=1)
