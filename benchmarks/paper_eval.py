@@ -55,6 +55,13 @@ def main() -> int:
                     help="add the row 'qdp-onpolicy': QDP's decoders with the encoder in DIR/encoder, fine-tuned "
                          "on on-policy states (qdp collect-states; train encoder --extra-store)")
     ap.add_argument("--no-curves", action="store_true")
+    ap.add_argument("--baseline-store", default=None,
+                    help="BC and DP3's demonstrations (default --store). The paper trains them on a fixed leg; "
+                         "the one_leg store (leg 4 every time) is that, the square_table store is not")
+    ap.add_argument("--baseline-run", default=None,
+                    help="BC and DP3's folder under --runs (default: the QDP folder, <runs>/<prefix>)")
+    ap.add_argument("--termination", default=None, choices=["learned", "privileged"],
+                    help="BC and DP3's termination (qdp eval --termination; default learned)")
     ap.add_argument("--cloud", default="synthetic", choices=["synthetic", "rendered"],
                     help="the learned rows' cloud (qdp eval --cloud; QDP-A reads true states either way): "
                          "synthetic, the paper's protocol (default), or rendered, the deployable path")
@@ -73,6 +80,7 @@ def main() -> int:
     runs = Path(a.runs)
     prefix = a.run_prefix or f"qdp_{a.preset}"
     main_dir, quat_dir, nq_dir = runs / prefix, runs / f"{prefix}_quat", runs / f"{prefix}_noquery"
+    base_dir = runs / a.baseline_run if a.baseline_run else main_dir
     res_dir = Path(a.results) / tag
     log: list = []
     rows = a.rows.split(",")
@@ -89,9 +97,10 @@ def main() -> int:
     for s in SKILL_NAMES:
         if not trained(main_dir / f"decoder_{s}"):
             sh([QDP, "train", "decoder", "--skill", s, "--out", str(main_dir), *common], log)
+    base_common = ["--store", a.baseline_store or a.store, "--preset", a.preset, "--quiet"]
     for b in ("bc", "dp3"):
-        if b in rows and not trained(main_dir / b):
-            sh([QDP, "train", b, "--out", str(main_dir), *common], log)
+        if b in rows and not trained(base_dir / b):
+            sh([QDP, "train", b, "--out", str(base_dir), *base_common], log)
     if "qdp-noquery" in rows and not trained(nq_dir / "encoder"):
         sh([QDP, "train", "encoder", "--no-query", "--out", str(nq_dir), *common], log)
     if "qdp-quat" in rows:
@@ -102,9 +111,10 @@ def main() -> int:
                 sh([QDP, "train", "decoder", "--skill", s, "--rotation", "quat", "--out", str(quat_dir), *common], log)
 
     # -------------------------------------------------------------- evaluation
+    term = ["--termination", a.termination] if a.termination else []
     spec = {
-        "bc": ["--policy", "bc", "--policy-dir", str(main_dir)],
-        "dp3": ["--policy", "dp3", "--policy-dir", str(main_dir)],
+        "bc": ["--policy", "bc", "--policy-dir", str(base_dir), *term],
+        "dp3": ["--policy", "dp3", "--policy-dir", str(base_dir), *term],
         "qdp": ["--policy", "qdp", "--policy-dir", str(main_dir)],
         "qdp-noquery": ["--policy", "qdp", "--policy-dir", str(main_dir), "--encoder-dir", str(nq_dir),
                         "--name", "qdp-noquery", "--label", "QDP w/o query",
@@ -141,13 +151,16 @@ def main() -> int:
         dec_total, enc_total = max(dec_steps), max(enc_steps)
         for name, pol in (("QDP", "qdp"), ("QDP-A", "qdp-a"), ("DP3", "dp3"), ("BC", "bc")):
             pts = []
-            run_steps = dec_steps if pol.startswith("qdp") else steps_of(main_dir / pol)
+            run_dir = main_dir if pol.startswith("qdp") else base_dir
+            run_steps = dec_steps if pol.startswith("qdp") else steps_of(base_dir / pol)
             total = max(run_steps)
             for st in run_steps:
                 frac = st / total
-                cmd = [QDP, "eval", "--policy", pol, "--policy-dir", str(main_dir), "--checkpoint-step", str(st),
+                cmd = [QDP, "eval", "--policy", pol, "--policy-dir", str(run_dir), "--checkpoint-step", str(st),
                        "--rollouts", str(CR), "--repetitions", "1", "--envs", str(a.envs), "--workers", str(a.workers),
                        "--seed", "30000", "--name", f"{pol}-step{st}", "--quiet"]
+                if pol in ("bc", "dp3"):
+                    cmd += term
                 if pol == "qdp":  # pair with the encoder checkpoint nearest the same training fraction
                     est = min(enc_steps, key=lambda e: abs(e / enc_total - frac))
                     cmd += ["--encoder-step", str(est)]

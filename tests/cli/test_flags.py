@@ -116,6 +116,7 @@ ROWS = [
     (("eval",), "pose_refine", _eval, "pose_refine", _none_word),
     (("eval",), "jit", _eval, "jit", _identity),
     (("eval",), "cloud", _eval, "cloud", _identity),
+    (("eval",), "termination", _eval, "termination", _identity),
     (("eval",), "hold_until_at_hole", _eval, "hold_until_at_hole", _identity),
     (("eval-hierarchy",), "furniture", _hier, "furniture", _identity),
     (("eval-hierarchy",), "randomness", _hier, "randomness", _identity),
@@ -266,6 +267,9 @@ def test_eval_choices_are_the_configs():
     assert list(_action(e, "timestep_spacing").choices) == list(SPACINGS)
     assert set(_action(e, "furniture").choices) == set(FURNITURE)
     assert set(_action(e, "randomness").choices) == set(LEVELS)
+    from qdp.policies.chunk_policy import TERMINATIONS
+
+    assert list(_action(e, "termination").choices) == list(TERMINATIONS)
 
 
 def test_eval_hold_flag_is_on_by_default_and_release_anywhere_turns_it_off():

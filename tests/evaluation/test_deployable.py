@@ -96,6 +96,42 @@ def test_a_whole_episode_runs_on_the_rig_observation_without_touching_the_simula
     env.close()
 
 
+class _GuardedChunk(_Guarded):
+    """:class:`_Guarded` for a baseline, which has no estimates to diagnose."""
+
+    def __getattribute__(self, name):
+        if name in ("record_truth", "skill_diagnostics"):
+            raise AttributeError(name)
+        return super().__getattribute__(name)
+
+
+@pytest.mark.parametrize("kind", ["bc", "dp3"])
+def test_a_baseline_runs_and_ends_its_skills_on_the_rig_observation_alone(kind, small_store, tmp_path):
+    """BC and DP3 on the deployable path: the cloud from the frames, the learned termination, and
+    no use of the simulator inside any call (the privileged predicate would need it)."""
+    from qdp.policies.baselines import presets, train_baseline
+    from qdp.policies.chunk_policy import ChunkPolicy
+    from qdp.policies.registry import load_model
+
+    cfg, tcfg = presets(kind)["tiny"]
+    train_baseline(kind, small_store, tmp_path / kind, cfg, tcfg, progress=False)
+    model = load_model(tmp_path / kind, kind)
+    from qdp.assembly.furniture import get_furniture
+
+    rig = cloud_source("rendered", get_furniture("one_leg"), cfg.n_points, cfg.table)
+    pol = ChunkPolicy("one_leg", model, rig, timeouts=TIMEOUTS)
+    env = _make_env()
+    guard = _GuardedChunk(pol, [env])
+    obs, queries, order = default_setup(env, 0)
+    res, _ = run_task(env, guard, queries, seed=0, order=order, obs=obs, skill_timeouts=TIMEOUTS,
+                      stop_on_failure=False, observer=RigObserver(SimCameras(env)))
+    assert res.safe_stop is None
+    assert [o.skill for o in res.outcomes] == ["stabilize", "grasp", "insert", "screw"]
+    assert guard.seen and all(set(o) <= RIG_KEYS for o in guard.seen)
+    assert all(o.est_error_mm is None for o in res.outcomes)
+    env.close()
+
+
 class _BrokenRig:
     """A frame source that goes wrong after ``after`` good reads, in one of several ways."""
 

@@ -17,7 +17,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      inference_steps=args.inference_steps, timestep_spacing=args.timestep_spacing,
                      hold_until_at_hole=args.hold_until_at_hole,
                      pose_refine=None if args.pose_refine == "none" else args.pose_refine,
-                     jit=args.jit, row=None if args.row == "none" else args.row, cloud=args.cloud)
+                     jit=args.jit, row=None if args.row == "none" else args.row, cloud=args.cloud,
+                     termination=args.termination)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -125,6 +126,10 @@ def register(sub) -> None:
                         "none (default) keeps the encoder's estimates: the paper's low level, which this protocol "
                         "measures (qdp eval-hierarchy defaults to icp, qdp demo to icp-rig)")
     add_cloud_argument(e, "synthetic")
+    e.add_argument("--termination", default=None, choices=["learned", "privileged"],
+                   help="BC and DP3: how a skill ends: learned (their progress head, default; the only one with "
+                        "--cloud rendered) or privileged (the simulator's success predicate, an oracle QDP does "
+                        "not get; the rows made before the learned one)")
     e.add_argument("--jit", action="store_true",
                    help="QDP: sample with the decoders' U-Nets traced and frozen by TorchScript (faster on a CPU)")
     hold = e.add_mutually_exclusive_group()

@@ -44,6 +44,7 @@ from qdp.evaluation.deployable import CLOUDS, observer_factory
 from qdp.evaluation.provenance import provenance
 from qdp.evaluation.reports import ROW_KEYS
 from qdp.models.diffusion import SPACINGS
+from qdp.policies.chunk_policy import TERMINATIONS
 from qdp.policies.qdp.refine import POSE_REFINE
 from qdp.sim.env import AssemblyEnv
 from qdp.sim.randomness import LEVELS
@@ -97,6 +98,10 @@ class EvalConfig:
     cloud: str = "synthetic"
     """Where the cloud comes from (:mod:`qdp.evaluation.deployable`): ``synthetic`` (the paper's
     protocol) or ``rendered`` (the deployable path: four depth cameras, the rig pipeline)."""
+    termination: str | None = None
+    """BC and DP3: how a skill ends (:mod:`qdp.policies.chunk_policy`): ``learned`` (their progress
+    head; the default, and the only one on the rendered cloud) or ``privileged`` (the simulator's
+    success predicate, an oracle QDP does not get). None for the other policies."""
     row: str | None = None
     """The paper's Table 1 row this result fills (a key of :data:`qdp.evaluation.reports.ROWS`:
     ``qdp``, ``qdp_wo_query``, ...; ``qdp report table`` finds rows by it). Default: from the
@@ -132,6 +137,14 @@ class EvalConfig:
                 c.require("pose_refine", not self.pose_refine or self.policy == "qdp",
                           f"refines the encoder's estimates: only for policy qdp, not {self.policy}")
             c.one_of("cloud", CLOUDS)
+            c.one_of("termination", TERMINATIONS, optional=True)
+            if c.ok("policy", "termination"):
+                c.require("termination", self.termination is None or self.policy in ("bc", "dp3"),
+                          f"{self.termination!r}: chooses how BC and DP3 end a skill, not {self.policy}")
+            if c.ok("termination", "cloud"):
+                c.require("termination", not (self.termination == "privileged" and self.cloud == "rendered"),
+                          "privileged: the success predicate reads the simulator's state, which the rendered "
+                          "(deployable) path must not; use learned")
             if c.ok("policy", "cloud"):
                 c.require("cloud", self.cloud == "synthetic" or self.policy not in ("expert", "qdp-a"),
                           f"rendered: policy {self.policy} reads the simulator's true state, which a rig does "
@@ -155,7 +168,7 @@ class EvalConfig:
                             encoder_step=self.encoder_step, pose_refine=self.pose_refine,
                             action_steps=self.action_steps, inference_steps=self.inference_steps,
                             timestep_spacing=self.timestep_spacing, hold_until_at_hole=self.hold_until_at_hole,
-                            jit=self.jit, seed=self.seed, cloud=self.cloud)
+                            jit=self.jit, seed=self.seed, cloud=self.cloud, termination=self.termination)
 
 
 # ------------------------------------------------------------------ policies

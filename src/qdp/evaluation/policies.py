@@ -17,7 +17,7 @@ from qdp.assembly.skills import Skill
 import qdp
 from qdp.evaluation.deployable import check_cloud, cloud_source
 from qdp.expert.policy import ExpertPolicy
-from qdp.policies.chunk_policy import ChunkPolicy
+from qdp.policies.chunk_policy import ChunkPolicy, check_termination
 from qdp.policies.qdp.refine import refine_config
 from qdp.policies.qdp.runtime import QdpPolicy, TerminalConfig
 from qdp.policies.registry import load_model
@@ -46,6 +46,8 @@ class PolicyChoice:
             (composed from the true part poses, the paper's protocol) or ``rendered`` (the rig
             pipeline on the depth cameras' frames of a rig observation; QDP, BC and DP3 only —
             the expert and QDP-A read the simulator's true state by design).
+        termination: BC and DP3: ``learned`` (their progress head; None means it) or ``privileged``
+            (the simulator's success predicate; refused on the rendered cloud).
     """
 
     kind: str
@@ -62,9 +64,17 @@ class PolicyChoice:
     seed: int = 0
     device: str = "cpu"
     cloud: str = "synthetic"
+    termination: str | None = None
 
     def __post_init__(self):
         check_cloud(self.cloud)
+        if self.termination is not None:
+            check_termination(self.termination)
+            if self.kind not in ("bc", "dp3"):
+                raise ValueError(f"termination chooses how BC and DP3 end a skill, not {self.kind}")
+            if self.termination == "privileged" and self.cloud == "rendered":
+                raise ValueError("termination 'privileged' reads the simulator's success predicate, which the "
+                                 "rendered (deployable) path must not; use 'learned'")
         if self.cloud == "rendered" and self.kind in ("expert", "qdp-a"):
             raise ValueError(f"policy {self.kind!r} reads the simulator's true state, which a rig does not have: "
                              "the rendered (deployable) cloud serves qdp, bc and dp3; use --cloud synthetic")
@@ -134,7 +144,8 @@ def policy_factory(choice: PolicyChoice, spec, shape_variant: str | None = None)
 
         def make_chunk(n):
             cs = cloud_source(choice.cloud, spec, model.cfg.n_points, model.cfg.table, shape_variant, choice.seed)
-            return ChunkPolicy(spec, model, cs, seed=choice.seed, n_envs=n, device=dev)
+            return ChunkPolicy(spec, model, cs, seed=choice.seed, n_envs=n, device=dev,
+                               termination=choice.termination or "learned")
 
         return make_chunk
 

@@ -31,8 +31,12 @@ def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg
     spec = store_furniture(store)
     comp = SyntheticCloud(spec, n_points=cfg.n_points, table=cfg.table, seed=tcfg.seed)
     tr, va = _split(store, tcfg)
-    kw = dict(horizon=cfg.horizon, n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps)
-    train_ds = CloudChunkDataset(store, comp, episodes=tr, augment=CloudAugment(), seed=tcfg.seed, **kw)
+    kw = dict(horizon=cfg.horizon, n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps,
+              relative=cfg.relative)
+    held = None
+    if max(cfg.held_offset_std) > 0:
+        held = (*cfg.held_offset_std, cfg.held_offset_max, cfg.held_offset_prob)
+    train_ds = CloudChunkDataset(store, comp, episodes=tr, augment=CloudAugment(), seed=tcfg.seed, held_offset=held, **kw)
     val_ds = CloudChunkDataset(store, comp, episodes=va, seed=tcfg.seed + 1, **kw) if va.any() else None
     cls = {"bc": BcModel, "dp3": Dp3Model}[kind]
     normalizers = train_ds.fit_normalizers(seed=tcfg.seed)

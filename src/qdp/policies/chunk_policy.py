@@ -1,9 +1,17 @@
 """Runtime of the point-cloud baselines (BC, DP3): cloud + proprioception -> action chunks.
 
 Same interface as QDP's runtime (``act``, ``act_batch``, ``done``, ``reset``, ``reset_env``), so the
-evaluation swaps one for the other. The baselines estimate no part states, so they have no terminal
-check of their own: a skill ends when the *privileged* success predicate holds (an oracle the QDP
-runtime does not get) or at its time-out.
+evaluation swaps one for the other. The baselines estimate no part states, so how a skill ends is a
+choice (``termination``):
+
+- ``"learned"`` (the default): the model's progress head (:class:`qdp.policies.cloud_data.CloudChunkModel`)
+  says how far into the skill the observation is; when the progress predicted with a chunk reaches
+  ``done_progress``, the skill ends once that chunk has been executed. It reads only the cloud and
+  the proprioception, so it runs on a rig.
+- ``"privileged"``: the simulator's success predicate, an oracle QDP's runtime does not get (the
+  baselines' termination before issue 23). Refused on rig observations.
+
+Either way the skill also ends at its time-out.
 """
 
 from __future__ import annotations
@@ -21,9 +29,19 @@ from qdp.policies.cloud_data import agent_state
 from qdp.policies.qdp.states import clip_gripper_width, ee_state
 
 
+TERMINATIONS = ("learned", "privileged")
+
+
+def check_termination(termination: str) -> str:
+    if termination not in TERMINATIONS:
+        raise ValueError(f"unknown termination {termination!r}; choose one of {list(TERMINATIONS)}")
+    return termination
+
+
 class ChunkPolicy:
     def __init__(self, furniture: FurnitureSpec | str, model, cloud_source=None, seed: int = 0, n_envs: int = 1,
-                 device: str = "cpu", timeouts: dict | None = None):
+                 device: str = "cpu", timeouts: dict | None = None, termination: str = "learned",
+                 done_progress: float = 0.9):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
         self.model = model.eval().to(device)
         self.cfg = model.cfg
@@ -33,6 +51,14 @@ class ChunkPolicy:
         self.device = torch.device(device)
         self.n_envs = n_envs
         self.timeouts = timeouts or {}
+        self.termination = check_termination(termination)
+        if not 0.0 < done_progress <= 1.0:
+            raise ValueError(f"done_progress must be in (0, 1], got {done_progress}")
+        if termination == "learned" and not getattr(self.cfg, "progress_weight", 0.0):
+            raise ValueError(f"this {getattr(model, 'kind', 'model')} was trained without a progress head "
+                             "(progress_weight 0): it cannot end skills by itself; retrain it or use "
+                             "termination='privileged' (the paper-protocol oracle)")
+        self.done_progress = float(done_progress)
         self.seed = seed
         self.reset(seed)
 
@@ -43,7 +69,8 @@ class ChunkPolicy:
         self.slots = [self._slot() for _ in range(self.n_envs)]
 
     def _slot(self) -> dict:
-        return {"query": None, "hist": deque(maxlen=self.cfg.n_obs_steps), "queue": deque(), "steps": 0}
+        return {"query": None, "hist": deque(maxlen=self.cfg.n_obs_steps), "queue": deque(), "steps": 0,
+                "progress": 0.0}
 
     def reset_env(self, env: int, seed: int | None = None) -> None:
         self.slots[env] = self._slot()
@@ -67,12 +94,14 @@ class ChunkPolicy:
         if due:
             pts = np.stack([np.asarray(self.cloud_source.cloud(clip_gripper_width(obs_list[b])).points, np.float32) for b in due])
             agent = np.stack([np.stack(self.slots[envs[b]]["hist"]) for b in due])
-            chunk = self.model.predict(torch.from_numpy(pts).to(self.device),
-                                       torch.as_tensor(agent, dtype=torch.float32, device=self.device),
-                                       generator=self.gen).cpu().numpy()
+            chunk, progress = self.model.predict(torch.from_numpy(pts).to(self.device),
+                                                 torch.as_tensor(agent, dtype=torch.float32, device=self.device),
+                                                 generator=self.gen, with_progress=True)
+            chunk, progress = chunk.cpu().numpy(), progress.cpu().numpy()
             start = self.cfg.n_obs_steps - 1
-            for b, c in zip(due, chunk):
+            for b, c, p in zip(due, chunk, progress):
                 self.slots[envs[b]]["queue"].extend(c[start:start + self.cfg.n_action_steps])
+                self.slots[envs[b]]["progress"] = float(p)
         out = np.empty((len(envs), 10))
         for b, e in enumerate(envs):
             out[b] = self.slots[e]["queue"].popleft()
@@ -88,4 +117,9 @@ class ChunkPolicy:
             return False
         if s["steps"] >= self.timeouts.get(Skill(query.skill), 10**9):
             return True
+        if self.termination == "learned":
+            return not s["queue"] and s["progress"] >= self.done_progress
+        if "parts" not in obs:
+            raise ValueError("termination='privileged' reads the simulator's part poses, which a rig observation "
+                             "does not hold: use termination='learned' on the deployable path")
         return bool(skill_succeeded(self.spec, obs, query))

@@ -4,7 +4,10 @@ action chunk.
 
 Items: ``points (N, 3)`` (synthetic cloud composed from the stored poses, as for QDP's encoder),
 ``agent (n_obs_steps, 10 + n_skills)`` end-effector state ``s_e`` plus the skill's one-hot (the
-baselines are told the skill by the hierarchy, not the part or contact), ``action (horizon, 10)``.
+baselines are told the skill by the hierarchy, not the part or contact), ``action (horizon, 10)``,
+(with ``relative``, the chunk's positions are offsets from the end-effector position of the last
+observed step, as QDP's decoders predict them: :func:`relative_actions`), ``progress ()`` how far into its skill's demonstrated segment the last observed step is, in [0, 1]
+(the target of the baselines' learned termination, :class:`qdp.policies.chunk_policy.ChunkPolicy`).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from qdp.assembly.skills import Skill
@@ -32,12 +36,31 @@ def agent_state(ee: np.ndarray, skill: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(ee, dtype=np.float32), oh], axis=-1)
 
 
+def relative_actions(action: np.ndarray | torch.Tensor, agent: np.ndarray | torch.Tensor, sign: float = -1.0):
+    """``action (B, T, 10)`` with its positions moved by ``sign *`` the end-effector position of the
+    last observed step of raw ``agent (B, n_obs, 10 + n_skills)`` (-1: absolute to relative, +1:
+    back). A new array or tensor of the same kind."""
+    origin = agent[:, -1, None, :3]
+    if isinstance(action, torch.Tensor):
+        return torch.cat([action[..., :3] + sign * origin, action[..., 3:]], dim=-1)
+    return np.concatenate([action[..., :3] + sign * origin, action[..., 3:]], axis=-1).astype(action.dtype)
+
+
 class CloudChunkDataset(Dataset):
-    """Windows over the segments of ``skills`` (all four by default) of a store."""
+    """Windows over the segments of ``skills`` (all four by default) of a store.
+
+    ``held_offset`` = ``(std_xy, std_z, max_norm, prob)`` (metres; None: off) is QDP's in-hand
+    offset augmentation (:func:`qdp.policies.qdp.decoder.shift_held_part`) for a cloud policy: an
+    insert window whose gripper command stays closed over the whole chunk is, with probability
+    ``prob``, composed with the held part moved by ``d ~ N(0, diag(sx, sx, sz))`` (clipped to
+    ``max_norm``) and its chunk's positions moved by ``-d``, which is what brings a part held
+    ``d`` off in the hand along the demonstrated path.
+    """
 
     def __init__(self, store: DemoStore | str | Path, composer, skills: list[str] | None = None, horizon: int = 16,
                  n_obs_steps: int = 2, n_action_steps: int = 8, episodes: np.ndarray | None = None,
-                 augment=None, seed: int = 0):
+                 augment=None, seed: int = 0, relative: bool = False,
+                 held_offset: tuple[float, float, float, float] | None = None):
         store = store if isinstance(store, DemoStore) else DemoStore(store)
         self.spec = store_furniture(store)
         self.composer, self.augment, self.seed = composer, augment, seed
@@ -45,8 +68,12 @@ class CloudChunkDataset(Dataset):
         q = store.step_array("query").astype(np.int64)
         wanted = [Skill.parse(s) for s in (skills or [s.name.lower() for s in Skill])]
         idx = []
+        seg_start = np.zeros(len(q), dtype=np.int64)
+        seg_len = np.ones(len(q), dtype=np.int64)
         for sk in wanted:
             segs = segments(store.episode_ends, q[:, 0], int(sk), None, episodes)
+            for a, b in segs:
+                seg_start[a:b], seg_len[a:b] = a, b - a
             if len(segs):
                 idx.append(window_indices(segs, horizon, n_obs_steps - 1, n_action_steps - 1))
         if not idx:
@@ -58,7 +85,13 @@ class CloudChunkDataset(Dataset):
         ee = ee_state(store.step_array("ee_pos"), store.step_array("ee_quat"), store.step_array("gripper_width"))
         self.agent = agent_state(ee, q[:, 0])[rows[:, :n_obs_steps]]
         self.action = store.step_array("action").astype(np.float32)[rows]
+        if relative:
+            self.action = relative_actions(self.action, self.agent)
         last = rows[:, n_obs_steps - 1]
+        self.held_offset = held_offset
+        self.held_part = q[last, 1]
+        self.can_shift = (q[last, 0] == int(Skill.INSERT)) & (self.action[..., 9] > 0).all(-1)
+        self.progress = ((last - seg_start[last]) / np.maximum(seg_len[last] - 1, 1)).astype(np.float32)
         self.part_poses = store.step_array("part_poses")[last]
         self.ee_pos, self.ee_quat = store.step_array("ee_pos")[last], store.step_array("ee_quat")[last]
         self.width = np.maximum(store.step_array("gripper_width")[last, 0], 0.0)
@@ -67,15 +100,35 @@ class CloudChunkDataset(Dataset):
     def __len__(self) -> int:
         return len(self.action)
 
-    def cloud(self, i: int, rng: np.random.Generator) -> np.ndarray:
-        pc = self.composer.compose(self.part_poses[i], self.ee_pos[i], self.ee_quat[i], float(self.width[i]), rng=rng)
+    def cloud(self, i: int, rng: np.random.Generator, shift: np.ndarray | None = None) -> np.ndarray:
+        poses = self.part_poses[i]
+        if shift is not None:
+            poses = poses.copy()
+            poses[self.held_part[i], :3] += shift
+        pc = self.composer.compose(poses, self.ee_pos[i], self.ee_quat[i], float(self.width[i]), rng=rng)
         pts = np.asarray(pc.points, dtype=np.float32)
         return self.augment(pts, rng) if self.augment is not None else pts
+
+    def _held_shift(self, i: int, rng: np.random.Generator) -> np.ndarray | None:
+        if self.held_offset is None or not self.can_shift[i]:
+            return None
+        sx, sz, max_norm, prob = self.held_offset
+        if rng.random() >= prob:
+            return None
+        d = rng.normal(size=3) * np.array([sx, sx, sz])
+        n = float(np.linalg.norm(d))
+        return d * min(1.0, max_norm / n) if n > 0 else d
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         self._calls += 1
         rng = np.random.default_rng([self.seed, int(i), self._calls])
-        return {"points": self.cloud(i, rng), "agent": self.agent[i], "action": self.action[i]}
+        shift = self._held_shift(i, rng)
+        action = self.action[i]
+        if shift is not None:
+            action = action.copy()
+            action[:, :3] -= shift.astype(np.float32)
+        return {"points": self.cloud(i, rng, shift), "agent": self.agent[i], "action": action,
+                "progress": self.progress[i]}
 
     def fit_normalizers(self, n_clouds: int = 256, seed: int = 0) -> dict[str, Normalizer]:
         rng = np.random.default_rng(seed)
@@ -86,7 +139,12 @@ class CloudChunkDataset(Dataset):
 
 class CloudChunkModel(torch.nn.Module):
     """What BC and DP3 share: the ``points`` / ``agent`` / ``action`` normalisers, saving and
-    rebuilding from a checkpoint's meta, and the input checks. Subclasses set ``config_cls``."""
+    rebuilding from a checkpoint's meta, the input checks, and the *progress head*: a small MLP on
+    the policy's observation features that regresses how far into the skill the observation is
+    (``progress`` in [0, 1], weighted by ``cfg.progress_weight`` in the loss). It is the baselines'
+    learned termination: a real robot has no success predicate to end a skill on. Subclasses set
+    ``config_cls`` and call :meth:`_build_progress_head` with their feature width.
+    """
 
     config_cls: type
 
@@ -104,7 +162,9 @@ class CloudChunkModel(torch.nn.Module):
 
     @classmethod
     def from_meta(cls, meta: dict):
-        return cls(from_dict(cls.config_cls, meta["config"]),
+        config = dict(meta["config"])
+        config.setdefault("progress_weight", 0.0)  # saved before the progress head existed: it has none
+        return cls(from_dict(cls.config_cls, config),
                    {k: Normalizer.from_state_dict(v) for k, v in meta["normalizers"].items()})
 
     def normalized_inputs(self, points: torch.Tensor, agent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -115,3 +175,22 @@ class CloudChunkModel(torch.nn.Module):
         if agent.dim() != 3 or tuple(agent.shape[1:]) != want:
             raise ValueError(f"agent state must be (B, {want[0]}, {want[1]}), got shape {tuple(agent.shape)}")
         return self.normalizers["points"].normalize(points), self.normalizers["agent"].normalize(agent)
+
+    def _build_progress_head(self, feat_dim: int, hidden: int = 64) -> None:
+        """The head, when ``cfg.progress_weight`` > 0 (a model without one has no learned termination)."""
+        self.progress_head = None
+        if self.cfg.progress_weight:
+            self.progress_head = torch.nn.Sequential(torch.nn.Linear(feat_dim, hidden), torch.nn.ReLU(),
+                                                     torch.nn.Linear(hidden, 1))
+
+    def progress_from_features(self, z: torch.Tensor) -> torch.Tensor:
+        """``z (B, feat_dim)`` observation features -> ``(B,)`` progress in [0, 1] (zeros without a head)."""
+        if self.progress_head is None:
+            return z.new_zeros(z.shape[0])
+        return torch.sigmoid(self.progress_head(z)[:, 0])
+
+    def progress_loss(self, z: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """MSE of the progress head against ``batch["progress"] (B,)``; zero without the target."""
+        if "progress" not in batch or self.progress_head is None:
+            return z.new_zeros(())
+        return F.mse_loss(self.progress_from_features(z), batch["progress"].to(z.dtype))

@@ -1,6 +1,7 @@
-"""BC: PointNet on the scene cloud + an MLP on the proprioception (and the skill's one-hot), fused
-by an MLP that regresses the whole normalised action chunk; mean-squared error. The same PointNet
-backbone as QDP's encoder, no query beyond the skill, no diffusion.
+"""BC: a PointNet on the scene cloud + an MLP on the proprioception (and the skill's one-hot), fused
+by an MLP that regresses the whole normalised action chunk; mean-squared error. No query beyond
+the skill, no diffusion. The ``cpu`` preset uses DP3's point encoder (per-point MLP 64-128-256 with
+LayerNorm, max-pool, projection to 64) and DP3's chunking (horizon 4, 2 observed, 3 executed).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import Normalizer, PointNet
-from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel
+from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel, relative_actions
 from qdp.common.checks import Checker
 from qdp.policies.qdp.config import check_chunk
 from qdp.policies.qdp.states import EE_DIM
@@ -23,6 +24,15 @@ ACTION_DIM = 10
 
 @dataclass
 class BcConfig:
+    """BC's model. pointnet_dims / point_feat: the point encoder; state_dims: the proprioception
+    MLP; head_dims / dropout: the regression head; horizon / n_obs_steps / n_action_steps: the chunk.
+    progress_weight: weight of the progress head's loss (the learned termination; 0 leaves the head
+        untrained and the policy needs ``termination="privileged"``).
+    relative: predict the chunk's positions as offsets from the end-effector position of the last
+        observed step (as QDP's decoders; False: absolute, as the baselines' papers).
+    held_offset_std (m, xy and z) / held_offset_max (m) / held_offset_prob: in-hand offset
+        augmentation of insert windows (:class:`qdp.policies.cloud_data.CloudChunkDataset`; 0: off).
+    """
     n_points: int = 512
     table: bool = False
     pointnet_dims: tuple[int, ...] = (64, 128, 256)
@@ -33,6 +43,11 @@ class BcConfig:
     horizon: int = 16
     n_obs_steps: int = 2
     n_action_steps: int = 8
+    progress_weight: float = 0.1
+    relative: bool = False
+    held_offset_std: tuple[float, float] = (0.0, 0.0)
+    held_offset_max: float = 0.012
+    held_offset_prob: float = 0.5
 
     def __post_init__(self):
         with Checker(self) as c:
@@ -44,11 +59,19 @@ class BcConfig:
             c.sizes("head_dims", min_length=0)
             c.number("dropout", 0.0, 1.0, hi_open=True)
             check_chunk(c)
+            c.number("progress_weight", 0.0)
+            c.flag("relative")
+            c.numbers("held_offset_std", length=2, lo=0.0)
+            c.number("held_offset_max", 0.0)
+            c.number("held_offset_prob", 0.0, 1.0)
 
 
 BC_PRESETS = {
-    "cpu": (BcConfig(), TrainConfig(steps=3000, batch_size=32, lr=1e-3, warmup_steps=200, threads=1)),
-    "paper": (BcConfig(n_points=4096, pointnet_dims=(64, 128, 256, 512), point_feat=512, head_dims=(1024, 1024)),
+    # DP3's point encoder (projection to 64) and chunking, an MLP head regressing the chunk
+    "cpu": (BcConfig(point_feat=64, horizon=4, n_obs_steps=2, n_action_steps=3, relative=True),
+            TrainConfig(steps=8000, batch_size=64, lr=1e-3, warmup_steps=500, threads=1, checkpoint_every=2000)),
+    "paper": (BcConfig(n_points=1024, point_feat=64, head_dims=(1024, 1024), horizon=4, n_obs_steps=2, n_action_steps=3,
+                       relative=True),
               TrainConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=500, num_workers=8)),
     "tiny": (BcConfig(n_points=64, pointnet_dims=(16, 32), point_feat=32, state_dims=(16,), head_dims=(32,),
                       dropout=0.0),
@@ -74,9 +97,14 @@ class BcNet(nn.Module):
         self.state, ds = _mlp(cfg.n_obs_steps * (EE_DIM + N_SKILLS), cfg.state_dims)
         self.head, dh = _mlp(cfg.point_feat + ds, cfg.head_dims, cfg.dropout)
         self.out = nn.Linear(dh, cfg.horizon * ACTION_DIM)
+        self.feat_dim = cfg.point_feat + ds
 
-    def forward(self, points: torch.Tensor, agent: torch.Tensor) -> torch.Tensor:
-        z = torch.cat([self.pointnet(points), self.state(agent.flatten(1))], dim=-1)
+    def features(self, points: torch.Tensor, agent: torch.Tensor) -> torch.Tensor:
+        """``(B, point_feat + state width)`` observation features."""
+        return torch.cat([self.pointnet(points), self.state(agent.flatten(1))], dim=-1)
+
+    def forward(self, points: torch.Tensor, agent: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        z = self.features(points, agent) if z is None else z
         return self.out(self.head(z)).view(-1, self.cfg.horizon, ACTION_DIM)
 
 
@@ -87,13 +115,21 @@ class BcModel(CloudChunkModel):
     def __init__(self, cfg: BcConfig, normalizers: dict[str, Normalizer]):
         super().__init__(cfg, normalizers)
         self.net = BcNet(cfg)
+        self._build_progress_head(self.net.feat_dim)
 
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        pred = self.net(*self.normalized_inputs(batch["points"], batch["agent"]))
-        loss = F.mse_loss(pred, self.normalizers["action"].normalize(batch["action"]))
-        return loss, {"loss": loss.item()}
+        z = self.net.features(*self.normalized_inputs(batch["points"], batch["agent"]))
+        action_loss = F.mse_loss(self.net(None, None, z), self.normalizers["action"].normalize(batch["action"]))
+        progress_loss = self.progress_loss(z, batch)
+        loss = action_loss + self.cfg.progress_weight * progress_loss
+        return loss, {"loss": loss.item(), "action_loss": action_loss.item(), "progress_loss": progress_loss.item()}
 
     @torch.no_grad()
-    def predict(self, points: torch.Tensor, agent: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Raw action chunk ``(B, horizon, 10)``."""
-        return self.normalizers["action"].unnormalize(self.net(*self.normalized_inputs(points, agent)))
+    def predict(self, points: torch.Tensor, agent: torch.Tensor, generator: torch.Generator | None = None,
+                with_progress: bool = False):
+        """Raw action chunk ``(B, horizon, 10)``; with ``with_progress`` also the progress ``(B,)``."""
+        z = self.net.features(*self.normalized_inputs(points, agent))
+        chunk = self.normalizers["action"].unnormalize(self.net(None, None, z))
+        if self.cfg.relative:
+            chunk = relative_actions(chunk, agent, +1.0)
+        return (chunk, self.progress_from_features(z)) if with_progress else chunk
