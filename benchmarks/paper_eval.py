@@ -55,6 +55,10 @@ def main() -> int:
                     help="add the row 'qdp-onpolicy': QDP's decoders with the encoder in DIR/encoder, fine-tuned "
                          "on on-policy states (qdp collect-states; train encoder --extra-store)")
     ap.add_argument("--no-curves", action="store_true")
+    ap.add_argument("--no-report", action="store_true",
+                    help="skip the table, the README section and the figures (a partial re-run: make them with qdp report)")
+    ap.add_argument("--curve-methods", default="qdp,qdp-a,dp3,bc",
+                    help="the learning curves to (re)make; the other series of an existing curves.json are kept")
     ap.add_argument("--baseline-store", default=None,
                     help="BC and DP3's demonstrations (default --store). The paper trains them on a fixed leg; "
                          "the one_leg store (leg 4 every time) is that, the square_table store is not")
@@ -92,14 +96,16 @@ def main() -> int:
 
     # ---------------------------------------------------------------- training
     common = ["--store", a.store, "--preset", a.preset, "--quiet"]
-    if not trained(main_dir / "encoder"):
+    curve_methods = set() if a.no_curves else set(a.curve_methods.split(","))
+    need_qdp = any(r.startswith("qdp") for r in rows) or bool(curve_methods & {"qdp", "qdp-a"})
+    if need_qdp and not trained(main_dir / "encoder"):
         sh([QDP, "train", "encoder", "--out", str(main_dir), *common], log)
     for s in SKILL_NAMES:
-        if not trained(main_dir / f"decoder_{s}"):
+        if need_qdp and not trained(main_dir / f"decoder_{s}"):
             sh([QDP, "train", "decoder", "--skill", s, "--out", str(main_dir), *common], log)
     base_common = ["--store", a.baseline_store or a.store, "--preset", a.preset, "--quiet"]
     for b in ("bc", "dp3"):
-        if b in rows and not trained(base_dir / b):
+        if (b in rows or b in curve_methods) and not trained(base_dir / b):
             sh([QDP, "train", b, "--out", str(base_dir), *base_common], log)
     if "qdp-noquery" in rows and not trained(nq_dir / "encoder"):
         sh([QDP, "train", "encoder", "--no-query", "--out", str(nq_dir), *common], log)
@@ -139,17 +145,21 @@ def main() -> int:
     # ---------------------------------------------------------- learning curves
     curves_path = res_dir / "curves.json"
     if not a.no_curves:
-        series: dict = {}
+        series: dict = json.loads(curves_path.read_text())["series"] if curves_path.exists() else {}
+        wanted = curve_methods
 
         def steps_of(run: Path) -> list[int]:
             return sorted(int(p.name[5:]) for p in (run / "checkpoints").glob("step_*") if p.is_dir())
 
         # checkpoints every decoder has (insert and screw train longer than stabilize and grasp)
-        dec_steps = sorted(set.intersection(*(set(steps_of(main_dir / f"decoder_{s}"))
-                                              for s in SKILL_NAMES)))
-        enc_steps = steps_of(main_dir / "encoder")
-        dec_total, enc_total = max(dec_steps), max(enc_steps)
+        if wanted & {"qdp", "qdp-a"}:
+            dec_steps = sorted(set.intersection(*(set(steps_of(main_dir / f"decoder_{s}"))
+                                                  for s in SKILL_NAMES)))
+            enc_steps = steps_of(main_dir / "encoder")
+            enc_total = max(enc_steps)
         for name, pol in (("QDP", "qdp"), ("QDP-A", "qdp-a"), ("DP3", "dp3"), ("BC", "bc")):
+            if pol not in wanted:
+                continue
             pts = []
             run_dir = main_dir if pol.startswith("qdp") else base_dir
             run_steps = dec_steps if pol.startswith("qdp") else steps_of(base_dir / pol)
@@ -176,15 +186,17 @@ def main() -> int:
                                         "rollouts_per_point": CR, "series": series})
 
     # ---------------------------------------------------------------- reports
-    sh([QDP, "report", "table", *map(str, outs), "--out", str(res_dir / "table.md"), "--readme", a.readme,
-        "--marker", f"eval-table-{tag}"], log)
-    if not a.no_curves:
-        sh([QDP, "report", "curves", str(curves_path), "--out", str(res_dir / "learning_curves.png")], log)
-    if "qdp" in rows:
-        sh([QDP, "report", "sankey", str(res_dir / "qdp.json"), "--out", str(res_dir / "sankey_qdp.png")], log)
+    if not a.no_report:
+        sh([QDP, "report", "table", *map(str, outs), "--out", str(res_dir / "table.md"), "--readme", a.readme,
+            "--marker", f"eval-table-{tag}"], log)
+        if not a.no_curves:
+            sh([QDP, "report", "curves", str(curves_path), "--out", str(res_dir / "learning_curves.png")], log)
+        if "qdp" in rows:
+            sh([QDP, "report", "sankey", str(res_dir / "qdp.json"), "--out", str(res_dir / "sankey_qdp.png")], log)
     from qdp.common.files import write_json_atomic
 
-    write_json_atomic(res_dir / "run_log.json", {"command": "python benchmarks/paper_eval.py " + " ".join(sys.argv[1:]),
+    log_name = "run_log.json" if not a.no_report else f"run_log_{'_'.join(rows)}.json"
+    write_json_atomic(res_dir / log_name, {"command": "python benchmarks/paper_eval.py " + " ".join(sys.argv[1:]),
                                                  "rollouts": R, "repetitions": S, "curve_rollouts": CR,
                                                  "wall_time_s": round(time.perf_counter() - t0, 1), "steps": log})
     return 0

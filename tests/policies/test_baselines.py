@@ -195,3 +195,39 @@ def test_a_baseline_saved_before_the_progress_head_loads_without_one_and_needs_t
     with pytest.raises(ValueError, match="without a progress head"):
         ChunkPolicy("one_leg", model)
     ChunkPolicy("one_leg", model, termination="privileged")
+
+
+def test_a_baseline_can_train_on_one_skills_windows(small_store, tmp_path):
+    from qdp.training.checkpoint import read_meta
+
+    cfg, tcfg = presets("bc")["tiny"]
+    train_baseline("bc", small_store, tmp_path / "bc", cfg, tcfg, progress=False, skills=["grasp"])
+    assert read_meta(tmp_path / "bc" / "model", "bc")["skills"] == ["grasp"]
+    with pytest.raises(ValueError):
+        train_baseline("bc", small_store, tmp_path / "bad", cfg, tcfg, progress=False, skills=["polish"])
+
+
+def test_a_skill_uses_its_own_model_where_there_is_one(one_leg_env, tmp_path):
+    from qdp.evaluation.policies import baseline_model_names
+
+    obs, _ = one_leg_env.reset(seed=0)
+    shared, grasp = _FixedProgressModel(0.1), _FixedProgressModel(0.95)
+    st, gr = Query(Skill.STABILIZE, 0, NO_CONTACT), Query(Skill.GRASP, 4, NO_CONTACT)
+    pol2 = ChunkPolicy("one_leg", {**{s: shared for s in Skill}, Skill.GRASP: grasp}, n_envs=2)
+    pol2.act_batch([obs, obs], [st, gr], [0, 1])  # a batch that mixes skills: one predict per model
+    assert pol2.slots[0]["progress"] == pytest.approx(0.1) and pol2.slots[1]["progress"] == pytest.approx(0.95)
+    with pytest.raises(ValueError, match="no model for the skills"):
+        ChunkPolicy("one_leg", {Skill.GRASP: grasp})
+    other = _FixedProgressModel(0.5)
+    other.cfg.n_points = 64
+    with pytest.raises(ValueError, match="must share the cloud"):
+        ChunkPolicy("one_leg", {**{s: shared for s in Skill}, Skill.SCREW: other})
+    # the folders: <kind>/ for every skill, <kind>_<skill>/ instead of it for that skill
+    (tmp_path / "dp3").mkdir()
+    assert baseline_model_names(tmp_path, "dp3") == ["dp3"]
+    (tmp_path / "dp3_grasp").mkdir()
+    assert baseline_model_names(tmp_path, "dp3") == ["dp3", "dp3_grasp"]
+    for s in ("stabilize", "insert", "screw"):
+        (tmp_path / f"dp3_{s}").mkdir()
+    (tmp_path / "dp3").rmdir()
+    assert sorted(baseline_model_names(tmp_path, "dp3")) == ["dp3_grasp", "dp3_insert", "dp3_screw", "dp3_stabilize"]

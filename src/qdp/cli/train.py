@@ -65,8 +65,10 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
     except KeyError:
         raise ValueError(f"unknown preset {args.preset!r} for {args.model}; choose one of {sorted(presets(args.model))}") from None
     cfg = override(cfg, n_points=args.points)
-    res = train_baseline(args.model, args.store, Path(args.out) / args.model, cfg, override(tcfg, **_overrides(args)),
-                         resume=not args.no_resume, progress=not args.quiet)
+    skills = None if args.skill == "all" else [args.skill]
+    name = args.model if skills is None else f"{args.model}_{args.skill}"
+    res = train_baseline(args.model, args.store, Path(args.out) / name, cfg, override(tcfg, **_overrides(args)),
+                         resume=not args.no_resume, progress=not args.quiet, skills=skills)
     print(json.dumps(res.__dict__, indent=1))
     return 0
 
@@ -127,4 +129,8 @@ def register(sub) -> None:
         b = tsub.add_parser(kind, help=text)
         common(b)
         b.add_argument("--points", type=int, default=None, help="points per cloud (default: preset's)")
+        b.add_argument("--skill", default="all", choices=["all", "stabilize", "grasp", "insert", "screw"],
+                       help=f"all (default): one {kind} model for every skill, in <out>/{kind}; a skill: a model "
+                            f"of that skill's windows only, in <out>/{kind}_<skill>, which qdp eval uses for that "
+                            f"skill instead of <out>/{kind}")
         b.set_defaults(func=_cmd_baseline)

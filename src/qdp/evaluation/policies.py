@@ -118,13 +118,23 @@ def _model_dir(choice: PolicyChoice, name: str) -> Path:
     return ck
 
 
+def baseline_model_names(root: Path, kind: str) -> list[str]:
+    """The model folders of a BC or DP3 policy in ``root``: ``<kind>/`` (one model for every
+    skill) and any ``<kind>_<skill>/`` (a model for that skill, used instead of the shared one);
+    without ``<kind>/`` all four skills need their own."""
+    per_skill = [f"{kind}_{s.name.lower()}" for s in Skill if (root / f"{kind}_{s.name.lower()}").is_dir()]
+    if (root / kind).exists() or len(per_skill) < len(Skill):
+        return [kind] + per_skill  # a missing shared model is reported by _model_dir
+    return per_skill
+
+
 def model_folders(choice: PolicyChoice) -> dict[str, Path]:
     """``{model name: folder}`` of every model ``choice`` loads (empty for the expert); raises
     ``FileNotFoundError`` saying what to do when one is missing."""
     if choice.kind == "expert":
         return {}
     if choice.kind in ("bc", "dp3"):
-        names = [choice.kind]
+        names = baseline_model_names(resolve_checkpoints(choice.checkpoints), choice.kind)
     else:
         names = [f"decoder_{s.name.lower()}" for s in Skill] + ([] if choice.kind == "qdp-a" else ["encoder"])
     return {n: _model_dir(choice, n) for n in names}
@@ -140,11 +150,13 @@ def policy_factory(choice: PolicyChoice, spec, shape_variant: str | None = None)
     dirs = model_folders(choice)
     dev = choice.device
     if choice.kind in ("bc", "dp3"):
-        model = load_model(dirs[choice.kind], choice.kind, device=dev)
+        loaded = {name: load_model(path, choice.kind, device=dev) for name, path in dirs.items()}
+        models = {s: loaded.get(f"{choice.kind}_{s.name.lower()}") or loaded[choice.kind] for s in Skill}
+        cfg = next(iter(loaded.values())).cfg
 
         def make_chunk(n):
-            cs = cloud_source(choice.cloud, spec, model.cfg.n_points, model.cfg.table, shape_variant, choice.seed)
-            return ChunkPolicy(spec, model, cs, seed=choice.seed, n_envs=n, device=dev,
+            cs = cloud_source(choice.cloud, spec, cfg.n_points, cfg.table, shape_variant, choice.seed)
+            return ChunkPolicy(spec, models, cs, seed=choice.seed, n_envs=n, device=dev,
                                termination=choice.termination or "learned")
 
         return make_chunk
@@ -171,4 +183,4 @@ def build_policy(choice: PolicyChoice, spec, n: int = 1):
     return policy_factory(choice, spec)(n)
 
 
-__all__ = ["POLICY_KINDS", "PolicyChoice", "build_policy", "model_folders", "policy_factory", "resolve_checkpoints"]
+__all__ = ["POLICY_KINDS", "PolicyChoice", "baseline_model_names", "build_policy", "model_folders", "policy_factory", "resolve_checkpoints"]

@@ -25,14 +25,15 @@ def presets(kind: str) -> dict:
 
 
 def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg, *, resume: bool = True,
-                   progress: bool = True) -> TrainResult:
+                   progress: bool = True, skills: list[str] | None = None) -> TrainResult:
+    """Train BC or DP3 on the windows of ``skills`` (default all four) of a demonstration store."""
     store = DemoStore(store_path)
     check_demonstrations(store)
     spec = store_furniture(store)
     comp = SyntheticCloud(spec, n_points=cfg.n_points, table=cfg.table, seed=tcfg.seed)
     tr, va = _split(store, tcfg)
     kw = dict(horizon=cfg.horizon, n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps,
-              relative=cfg.relative)
+              relative=cfg.relative, skills=skills)
     held = None
     if max(cfg.held_offset_std) > 0:
         held = (*cfg.held_offset_std, cfg.held_offset_max, cfg.held_offset_prob)
@@ -42,5 +43,6 @@ def train_baseline(kind: str, store_path: str | Path, out: str | Path, cfg, tcfg
     normalizers = train_ds.fit_normalizers(seed=tcfg.seed)
     seed_everything(tcfg.seed)  # the initial weights: a function of the seed, not of what ran before
     model = cls(cfg, normalizers)
-    meta = {"furniture": spec.name, "store": str(store_path), "store_episodes": store.n_episodes, "cloud": "synthetic"}
+    meta = {"furniture": spec.name, "store": str(store_path), "store_episodes": store.n_episodes, "cloud": "synthetic",
+            "skills": skills or "all"}
     return train(model, train_ds, val_ds, tcfg, out, resume=resume, progress=progress, extra_meta=meta)

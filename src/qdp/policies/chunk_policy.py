@@ -12,6 +12,9 @@ choice (``termination``):
   baselines' termination before issue 23). Refused on rig observations.
 
 Either way the skill also ends at its time-out.
+
+``model`` is one model for every skill, or ``{skill: model}`` (a skill's own model, trained on its
+windows alone: ``qdp train bc --skill grasp``); the models share the cloud and the observed steps.
 """
 
 from __future__ import annotations
@@ -43,8 +46,19 @@ class ChunkPolicy:
                  device: str = "cpu", timeouts: dict | None = None, termination: str = "learned",
                  done_progress: float = 0.9):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
-        self.model = model.eval().to(device)
-        self.cfg = model.cfg
+        models = dict(model) if isinstance(model, dict) else {s: model for s in Skill}
+        self.models = {Skill(k): m.eval().to(device) for k, m in models.items()}
+        missing = sorted(s.name.lower() for s in set(Skill) - set(self.models))
+        if missing:
+            raise ValueError(f"no model for the skills {missing}: give one model, or one per skill")
+        self.model = self.models[Skill.STABILIZE]
+        self.cfg = self.model.cfg
+        for sk, m in self.models.items():
+            for f in ("n_points", "table", "n_obs_steps"):
+                if getattr(m.cfg, f) != getattr(self.cfg, f):
+                    raise ValueError(f"the {sk.name.lower()} model's {f} is {getattr(m.cfg, f)!r}, the stabilize "
+                                     f"model's {getattr(self.cfg, f)!r}: the skills' models must share the cloud "
+                                     "and the observed steps")
         if cloud_source is None:
             cloud_source = SyntheticCloud(self.spec, n_points=self.cfg.n_points, table=self.cfg.table, seed=seed)
         self.cloud_source = cloud_source
@@ -54,9 +68,11 @@ class ChunkPolicy:
         self.termination = check_termination(termination)
         if not 0.0 < done_progress <= 1.0:
             raise ValueError(f"done_progress must be in (0, 1], got {done_progress}")
-        if termination == "learned" and not getattr(self.cfg, "progress_weight", 0.0):
-            raise ValueError(f"this {getattr(model, 'kind', 'model')} was trained without a progress head "
-                             "(progress_weight 0): it cannot end skills by itself; retrain it or use "
+        untrained = sorted(sk.name.lower() for sk, m in self.models.items()
+                           if not getattr(m.cfg, "progress_weight", 0.0))
+        if termination == "learned" and untrained:
+            raise ValueError(f"the {getattr(self.model, 'kind', 'model')} model of {untrained} was trained without a "
+                             "progress head (progress_weight 0): it cannot end skills by itself; retrain it or use "
                              "termination='privileged' (the paper-protocol oracle)")
         self.done_progress = float(done_progress)
         self.seed = seed
@@ -92,16 +108,21 @@ class ChunkPolicy:
             if not s["queue"]:
                 due.append(b)
         if due:
-            pts = np.stack([np.asarray(self.cloud_source.cloud(clip_gripper_width(obs_list[b])).points, np.float32) for b in due])
-            agent = np.stack([np.stack(self.slots[envs[b]]["hist"]) for b in due])
-            chunk, progress = self.model.predict(torch.from_numpy(pts).to(self.device),
-                                                 torch.as_tensor(agent, dtype=torch.float32, device=self.device),
-                                                 generator=self.gen, with_progress=True)
-            chunk, progress = chunk.cpu().numpy(), progress.cpu().numpy()
-            start = self.cfg.n_obs_steps - 1
-            for b, c, p in zip(due, chunk, progress):
-                self.slots[envs[b]]["queue"].extend(c[start:start + self.cfg.n_action_steps])
-                self.slots[envs[b]]["progress"] = float(p)
+            pts = {b: np.asarray(self.cloud_source.cloud(clip_gripper_width(obs_list[b])).points, np.float32) for b in due}
+            groups: dict[int, list[int]] = {}  # one batch per model, in the order the environments come
+            for b in due:
+                groups.setdefault(id(self.models[Skill(queries[b].skill)]), []).append(b)
+            for group in groups.values():
+                model = self.models[Skill(queries[group[0]].skill)]
+                agent = np.stack([np.stack(self.slots[envs[b]]["hist"]) for b in group])
+                chunk, progress = model.predict(torch.from_numpy(np.stack([pts[b] for b in group])).to(self.device),
+                                                torch.as_tensor(agent, dtype=torch.float32, device=self.device),
+                                                generator=self.gen, with_progress=True)
+                chunk, progress = chunk.cpu().numpy(), progress.cpu().numpy()
+                start = model.cfg.n_obs_steps - 1
+                for b, c, p in zip(group, chunk, progress):
+                    self.slots[envs[b]]["queue"].extend(c[start:start + model.cfg.n_action_steps])
+                    self.slots[envs[b]]["progress"] = float(p)
         out = np.empty((len(envs), 10))
         for b, e in enumerate(envs):
             out[b] = self.slots[e]["queue"].popleft()
