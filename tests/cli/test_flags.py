@@ -117,6 +117,7 @@ ROWS = [
     (("eval",), "jit", _eval, "jit", _identity),
     (("eval",), "cloud", _eval, "cloud", _identity),
     (("eval",), "termination", _eval, "termination", _identity),
+    (("eval",), "done_progress", _eval, "done_progress", _identity),
     (("eval",), "hold_until_at_hole", _eval, "hold_until_at_hole", _identity),
     (("eval-hierarchy",), "furniture", _hier, "furniture", _identity),
     (("eval-hierarchy",), "randomness", _hier, "randomness", _identity),

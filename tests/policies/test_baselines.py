@@ -110,13 +110,13 @@ class _FixedProgressModel(torch.nn.Module):
 def test_learned_termination_ends_a_skill_after_the_chunk_that_predicted_its_end(one_leg_env):
     obs, _ = one_leg_env.reset(seed=0)
     q = Query(Skill.STABILIZE, 0, NO_CONTACT)
-    ending = ChunkPolicy("one_leg", _FixedProgressModel(0.95))
+    ending = ChunkPolicy("one_leg", _FixedProgressModel(0.99))
     assert not ending.done(obs, q)  # nothing predicted for this query yet
     ending.act(obs, q)  # a chunk of 3 actions predicted, 2 left
     assert not ending.done(obs, q)
     ending.act(obs, q)
     ending.act(obs, q)
-    assert ending.done(obs, q)  # chunk executed and its progress was past 0.9
+    assert ending.done(obs, q)  # chunk executed and its progress was past 0.97
     going_on = ChunkPolicy("one_leg", _FixedProgressModel(0.5))
     for _ in range(3):
         going_on.act(obs, q)

@@ -18,7 +18,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      hold_until_at_hole=args.hold_until_at_hole,
                      pose_refine=None if args.pose_refine == "none" else args.pose_refine,
                      jit=args.jit, row=None if args.row == "none" else args.row, cloud=args.cloud,
-                     termination=args.termination)
+                     termination=args.termination, done_progress=args.done_progress)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -130,6 +130,8 @@ def register(sub) -> None:
                    help="BC and DP3: how a skill ends: learned (their progress head, default; the only one with "
                         "--cloud rendered) or privileged (the simulator's success predicate, an oracle QDP does "
                         "not get; the rows made before the learned one)")
+    e.add_argument("--done-progress", type=float, default=None,
+                   help="BC and DP3, learned termination: the predicted progress (0-1] that ends a skill (default 0.97)")
     e.add_argument("--jit", action="store_true",
                    help="QDP: sample with the decoders' U-Nets traced and frozen by TorchScript (faster on a CPU)")
     hold = e.add_mutually_exclusive_group()

@@ -102,6 +102,9 @@ class EvalConfig:
     """BC and DP3: how a skill ends (:mod:`qdp.policies.chunk_policy`): ``learned`` (their progress
     head; the default, and the only one on the rendered cloud) or ``privileged`` (the simulator's
     success predicate, an oracle QDP does not get). None for the other policies."""
+    done_progress: float | None = None
+    """BC and DP3 with the learned termination: the progress at which a skill ends (None: the
+    policy's 0.97)."""
     row: str | None = None
     """The paper's Table 1 row this result fills (a key of :data:`qdp.evaluation.reports.ROWS`:
     ``qdp``, ``qdp_wo_query``, ...; ``qdp report table`` finds rows by it). Default: from the
@@ -138,6 +141,10 @@ class EvalConfig:
                           f"refines the encoder's estimates: only for policy qdp, not {self.policy}")
             c.one_of("cloud", CLOUDS)
             c.one_of("termination", TERMINATIONS, optional=True)
+            c.number("done_progress", 0.0, 1.0, lo_open=True, optional=True)
+            if c.ok("policy", "done_progress"):
+                c.require("done_progress", self.done_progress is None or self.policy in ("bc", "dp3"),
+                          f"{self.done_progress!r}: ends BC's and DP3's skills, not {self.policy}'s")
             if c.ok("policy", "termination"):
                 c.require("termination", self.termination is None or self.policy in ("bc", "dp3"),
                           f"{self.termination!r}: chooses how BC and DP3 end a skill, not {self.policy}")
@@ -168,7 +175,8 @@ class EvalConfig:
                             encoder_step=self.encoder_step, pose_refine=self.pose_refine,
                             action_steps=self.action_steps, inference_steps=self.inference_steps,
                             timestep_spacing=self.timestep_spacing, hold_until_at_hole=self.hold_until_at_hole,
-                            jit=self.jit, seed=self.seed, cloud=self.cloud, termination=self.termination)
+                            jit=self.jit, seed=self.seed, cloud=self.cloud, termination=self.termination,
+                            done_progress=self.done_progress)
 
 
 # ------------------------------------------------------------------ policies

@@ -48,6 +48,7 @@ class PolicyChoice:
             the expert and QDP-A read the simulator's true state by design).
         termination: BC and DP3: ``learned`` (their progress head; None means it) or ``privileged``
             (the simulator's success predicate; refused on the rendered cloud).
+        done_progress: BC and DP3, learned termination: the progress that ends a skill (None: 0.97).
     """
 
     kind: str
@@ -65,6 +66,7 @@ class PolicyChoice:
     device: str = "cpu"
     cloud: str = "synthetic"
     termination: str | None = None
+    done_progress: float | None = None
 
     def __post_init__(self):
         check_cloud(self.cloud)
@@ -157,7 +159,8 @@ def policy_factory(choice: PolicyChoice, spec, shape_variant: str | None = None)
         def make_chunk(n):
             cs = cloud_source(choice.cloud, spec, cfg.n_points, cfg.table, shape_variant, choice.seed)
             return ChunkPolicy(spec, models, cs, seed=choice.seed, n_envs=n, device=dev,
-                               termination=choice.termination or "learned")
+                               termination=choice.termination or "learned",
+                               **({} if choice.done_progress is None else {"done_progress": choice.done_progress}))
 
         return make_chunk
 

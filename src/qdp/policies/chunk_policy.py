@@ -44,7 +44,7 @@ def check_termination(termination: str) -> str:
 class ChunkPolicy:
     def __init__(self, furniture: FurnitureSpec | str, model, cloud_source=None, seed: int = 0, n_envs: int = 1,
                  device: str = "cpu", timeouts: dict | None = None, termination: str = "learned",
-                 done_progress: float = 0.9):
+                 done_progress: float = 0.97):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
         models = dict(model) if isinstance(model, dict) else {s: model for s in Skill}
         self.models = {Skill(k): m.eval().to(device) for k, m in models.items()}
