@@ -36,6 +36,23 @@ def agent_state(ee: np.ndarray, skill: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(ee, dtype=np.float32), oh], axis=-1)
 
 
+def check_baseline_options(c) -> None:
+    """Check the options BC's and DP3's configurations share (``c``: their :class:`Checker`):
+
+    progress_weight: weight of the progress head's loss (the learned termination; 0 builds no head
+        and the policy needs ``termination="privileged"``).
+    relative: predict the chunk's positions as offsets from the end-effector position of the last
+        observed step (as QDP's decoders; False: absolute, as the baselines' papers).
+    held_offset_std (m, xy and z) / held_offset_max (m) / held_offset_prob: in-hand offset
+        augmentation of insert windows (:class:`CloudChunkDataset`; 0: off).
+    """
+    c.number("progress_weight", 0.0)
+    c.flag("relative")
+    c.numbers("held_offset_std", length=2, lo=0.0)
+    c.number("held_offset_max", 0.0)
+    c.number("held_offset_prob", 0.0, 1.0)
+
+
 def relative_actions(action: np.ndarray | torch.Tensor, agent: np.ndarray | torch.Tensor, sign: float = -1.0):
     """``action (B, T, 10)`` with its positions moved by ``sign *`` the end-effector position of the
     last observed step of raw ``agent (B, n_obs, 10 + n_skills)`` (-1: absolute to relative, +1:

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from qdp.models import Normalizer, PointNet
-from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel, relative_actions
+from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel, check_baseline_options, relative_actions
 from qdp.common.checks import Checker
 from qdp.policies.qdp.config import check_chunk
 from qdp.policies.qdp.states import EE_DIM
@@ -26,12 +26,7 @@ ACTION_DIM = 10
 class BcConfig:
     """BC's model. pointnet_dims / point_feat: the point encoder; state_dims: the proprioception
     MLP; head_dims / dropout: the regression head; horizon / n_obs_steps / n_action_steps: the chunk.
-    progress_weight: weight of the progress head's loss (the learned termination; 0 leaves the head
-        untrained and the policy needs ``termination="privileged"``).
-    relative: predict the chunk's positions as offsets from the end-effector position of the last
-        observed step (as QDP's decoders; False: absolute, as the baselines' papers).
-    held_offset_std (m, xy and z) / held_offset_max (m) / held_offset_prob: in-hand offset
-        augmentation of insert windows (:class:`qdp.policies.cloud_data.CloudChunkDataset`; 0: off).
+    progress_weight, relative, held_offset_*: :func:`qdp.policies.cloud_data.check_baseline_options`.
     """
     n_points: int = 512
     table: bool = False
@@ -59,11 +54,7 @@ class BcConfig:
             c.sizes("head_dims", min_length=0)
             c.number("dropout", 0.0, 1.0, hi_open=True)
             check_chunk(c)
-            c.number("progress_weight", 0.0)
-            c.flag("relative")
-            c.numbers("held_offset_std", length=2, lo=0.0)
-            c.number("held_offset_max", 0.0)
-            c.number("held_offset_prob", 0.0, 1.0)
+            check_baseline_options(c)
 
 
 BC_PRESETS = {

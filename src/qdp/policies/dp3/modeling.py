@@ -16,7 +16,7 @@ from torch import nn
 
 from qdp.models import ConditionalUnet1D, Normalizer, PointNet
 from qdp.models.diffusion import ddim_sample_unet, make_schedulers
-from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel, relative_actions
+from qdp.policies.cloud_data import N_SKILLS, CloudChunkModel, check_baseline_options, relative_actions
 from qdp.common.checks import Checker
 from qdp.policies.qdp.config import check_chunk, check_unet
 from qdp.policies.qdp.states import EE_DIM
@@ -30,12 +30,7 @@ class Dp3Config:
     """DP3's model. encoder_dims / point_feat: the point encoder; state_dims: the proprioception MLP;
     down_dims / step_embed_dim / kernel_size / n_groups: the U-Net; train_steps / inference_steps:
     DDPM and DDIM steps; horizon / n_obs_steps / n_action_steps: the chunk.
-    progress_weight: weight of the progress head's loss (the learned termination; 0 leaves the head
-        untrained and the policy needs ``termination="privileged"``).
-    relative: predict the chunk's positions as offsets from the end-effector position of the last
-        observed step (as QDP's decoders; False: absolute, as the baselines' papers).
-    held_offset_std (m, xy and z) / held_offset_max (m) / held_offset_prob: in-hand offset
-        augmentation of insert windows (:class:`qdp.policies.cloud_data.CloudChunkDataset`; 0: off).
+    progress_weight, relative, held_offset_*: :func:`qdp.policies.cloud_data.check_baseline_options`.
     """
     n_points: int = 512
     table: bool = False
@@ -68,11 +63,7 @@ class Dp3Config:
             check_unet(c)
             if c.integer("train_steps", 1):
                 c.integer("inference_steps", 1, self.train_steps)
-            c.number("progress_weight", 0.0)
-            c.flag("relative")
-            c.numbers("held_offset_std", length=2, lo=0.0)
-            c.number("held_offset_max", 0.0)
-            c.number("held_offset_prob", 0.0, 1.0)
+            check_baseline_options(c)
 
 
 DP3_PRESETS = {
