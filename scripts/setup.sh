@@ -9,9 +9,9 @@ PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 
 # 1. System packages: EGL (default) and OSMesa (fallback) for offscreen MuJoCo rendering,
-#    ffmpeg comes with imageio-ffmpeg.
+#    ffmpeg comes with imageio-ffmpeg; libusb for pyrealsense2 (the RealSense extra).
 need_apt=()
-for pkg in libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6; do
+for pkg in libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libusb-1.0-0; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then
@@ -37,6 +37,11 @@ VPY=.venv/bin/python
 "$VPY" -m pip install -q -r requirements/lock.txt
 "$VPY" -m pip install -q --no-deps furniture-bench==0.1 gymnasium-robotics==1.4.2
 "$VPY" -m pip install -q --no-deps -e .
+#    The optional extras the tests exercise (RealSense over its software device, OpenCV for qdp calibrate);
+#    QDP_NO_EXTRAS=1 skips them (their tests then skip).
+if [ "${QDP_NO_EXTRAS:-0}" != "1" ]; then
+  "$VPY" -m pip install -q --no-deps -r requirements/extras.txt
+fi
 # 5. Derived files made from the installed third-party assets (never committed): the hand geometry
 #    that synthetic clouds draw, exported from the robot description into $QDP_CACHE.
 "$VPY" -m qdp.sim.hand_geometry >/dev/null

@@ -42,7 +42,8 @@ ROOMS: dict[str, set[str]] = {
     "policies": {"training", "perception", "data"},  # QDP, BC, DP3: configs, models, runtimes
     "evaluation": {"policies"},     # the policy factory, the harness, on-policy state collection, tables
     "planner": {"evaluation"},      # segmenters, marks, VLM clients and the rule-based planner
-    "agent": {"planner"},           # the hierarchy: planner -> query -> skill runtime
+    "robot": {"evaluation"},        # arm and rig contracts, the simulator's and hardware back-ends, safety
+    "agent": {"planner", "robot"},  # the hierarchy: planner -> query -> skill runtime; the deployment loop
     "cli": {"agent"},               # the ``qdp`` sub-commands; nothing imports it
 }
 ROOT_ROOM = "common"  # ``qdp/__init__.py``: version constants and the MuJoCo GL default
@@ -65,6 +66,8 @@ OPTIONAL_EXTRAS = {
     "accelerate": "multi-GPU training helpers",
     "open3d": "point-cloud viewers",
     "plotly": "figures, optional for the base install",
+    "cv2": "OpenCV's ChArUco detector and hand-eye solver for qdp calibrate",
+    "kortex_api": "Kinova's Kortex Python API (a wheel from Kinova, not on the package index)",
 }
 
 # (importer, imported room) pairs still pointing the wrong way, in files owned by other engineers.

@@ -90,6 +90,15 @@ def _cmd_collect_states(args: argparse.Namespace) -> int:
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     from qdp.data.replay import replay_episode
+    from qdp.robot.log import is_deploy_log, render_log_video, summarize_log
+
+    if is_deploy_log(args.store):  # a qdp deploy log: no simulator state, the frames the loop saw
+        print(json.dumps(summarize_log(args.store), indent=1))
+        if not args.no_video:
+            from pathlib import Path
+
+            print(render_log_video(args.store, args.out or Path(args.store) / "frames.mp4"))
+        return 0
 
     report = replay_episode(args.store, args.episode, camera=args.camera, out=args.out,
                             size=tuple(int(v) for v in args.size.lower().split("x"))[::-1])
@@ -165,8 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_cloud_argument(cs, "synthetic")
     cs.set_defaults(func=_cmd_collect_states)
 
-    p_rep = sub.add_parser("replay", help="render a stored episode by restoring its simulator states")
-    p_rep.add_argument("store")
+    p_rep = sub.add_parser("replay", help="render a stored episode by restoring its simulator states, or show a "
+                                          "qdp deploy log (its summary and a video of the frames it kept)")
+    p_rep.add_argument("store", help="a demonstration store, or a qdp deploy log folder")
+    p_rep.add_argument("--no-video", action="store_true", help="deploy log: the summary only")
     p_rep.add_argument("--episode", type=int, default=0)
     p_rep.add_argument("--camera", default="front")
     p_rep.add_argument("--size", default="320x240", help="video size WxH")
@@ -181,12 +192,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="outputs/render")
     r.set_defaults(func=_cmd_render)
 
+    from qdp.cli import calibrate as _calibrate
+    from qdp.cli import deploy as _deploy
     from qdp.cli import eval as _eval
     from qdp.cli import plan as _plan
     from qdp.cli import pointcloud as _pointcloud
     from qdp.cli import report as _report
     from qdp.cli import train as _train
 
+    _calibrate.register(sub)
+    _deploy.register(sub)
     _eval.register(sub)
     _plan.register(sub)
     _pointcloud.register(sub)

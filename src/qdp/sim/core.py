@@ -19,7 +19,7 @@ from qdp.assembly.transforms import make_pose, mat_to_quat, pose_inv, rot_x, rot
 from qdp.sim.controller import OSCGains, OperationalSpaceController
 from qdp.sim.robots import RobotSpec, get_robot
 from qdp.assembly.cell import FixtureSpec
-from qdp.sim.scene import build_scene_xml
+from qdp.sim.scene import CalibrationBoard, build_scene_xml
 from qdp.sim.thread import Threads, _body_pose
 
 
@@ -39,6 +39,8 @@ class SimConfig:
         osc_every: physics steps between OSC recomputations.
         gains: OSC gains.
         shape_variants: ``{leg name: variant}`` (:mod:`qdp.sim.shapes`).
+        calibration_board: a ChArUco board rendered on the hand for ``qdp calibrate``
+            (:class:`qdp.sim.scene.CalibrationBoard`); None (the default): no board.
     """
 
     furniture: str = "square_table"
@@ -48,6 +50,7 @@ class SimConfig:
     osc_every: int = 10
     gains: OSCGains = OSCGains()
     shape_variants: dict[str, str] = field(default_factory=dict)
+    calibration_board: CalibrationBoard | None = None
 
     @property
     def substeps(self) -> int:
@@ -94,7 +97,7 @@ class AssemblySim:
         self.fixture = FixtureSpec()
         self.xml = build_scene_xml(
             self.spec, self.robot, timestep=config.timestep, fixture=self.fixture,
-            shape_variants=config.shape_variants,
+            shape_variants=config.shape_variants, calibration_board=config.calibration_board,
         )
         self.model = _compile_quietly(self.xml)
         self.data = mujoco.MjData(self.model)

@@ -40,7 +40,7 @@ from qdp.assembly.transforms import (
 from qdp.sim.cameras import CameraFrame, CameraRig
 from qdp.sim.core import AssemblySim, SimConfig, SimulationUnstable, resting_pose
 from qdp.sim.randomness import level, sample_layout
-from qdp.sim.scene import DEFAULT_CAMERAS, WRIST_CAMERA
+from qdp.sim.scene import DEFAULT_CAMERAS, WRIST_CAMERA, CalibrationBoard
 
 WORKSPACE_LIMITS = np.array([[0.20, 0.80], [-0.45, 0.45], [0.0, 0.50]])  # m, world x/y/z
 CAMERA_NAMES = tuple(c.name for c in DEFAULT_CAMERAS) + (WRIST_CAMERA,)
@@ -62,6 +62,9 @@ class AssemblyEnv(gym.Env):
             one_leg are usually evaluated with 700).
         shape_variants: ``{part name: variant}`` shape variants, e.g. ``{"leg4": "twisted"}``.
         sim_config: physics settings (timestep, control rate, OSC gains).
+        calibration_board: a ChArUco board rendered on the hand, for ``qdp calibrate``
+            (:class:`qdp.sim.scene.CalibrationBoard`); None (the default): no board. It overrides
+            ``sim_config.calibration_board``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -79,6 +82,7 @@ class AssemblyEnv(gym.Env):
         shape_variants: dict[str, str] | None = None,
         render_mode: str | None = "rgb_array",
         sim_config: SimConfig | None = None,
+        calibration_board: CalibrationBoard | None = None,
     ):
         super().__init__()
         if action_mode not in ("absolute", "delta"):
@@ -94,6 +98,7 @@ class AssemblyEnv(gym.Env):
         cfg = SimConfig(
             furniture=furniture, robot=robot, timestep=cfg.timestep, control_hz=cfg.control_hz,
             osc_every=cfg.osc_every, gains=cfg.gains, shape_variants=dict(shape_variants or {}),
+            calibration_board=calibration_board if calibration_board is not None else cfg.calibration_board,
         )
         self.sim = AssemblySim(cfg)
         self.furniture = self.sim.spec  # the FurnitureSpec (gymnasium owns `spec`)

@@ -27,10 +27,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import re
+from pathlib import Path
+
 import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec, PartKind
-from qdp.assembly.transforms import mat_to_quat
+from qdp.assembly.transforms import mat_to_quat, quat_to_mat
 from qdp.assembly.cell import FixtureSpec
 from qdp.assembly.shapes import leg_body_span
 from qdp.sim.thread import THREAD_FRICTION
@@ -54,6 +57,76 @@ DEFAULT_CAMERAS = (
     CameraSpec("right", (0.55, -0.62, 0.40), (0.50, 0.0, 0.03)),
 )
 WRIST_CAMERA = "wrist"
+
+
+@dataclass(frozen=True)
+class CalibrationBoard:
+    """A flat printed calibration board (a ChArUco target) fixed to the hand, for ``qdp calibrate``.
+
+    Rendered only, never touched: a thin textured box with no collisions and no mass, in a body
+    that is a child of the hand at exactly the tool-centre site's frame, so its pose in the tool
+    frame is ``(pos, quat)`` by construction.
+
+    Attributes:
+        texture: path of the PNG of the printed face (any size; its aspect should be ``size``'s).
+        size: ``(width, height)`` of the printed face, m: the PNG's columns span ``width``.
+        pos: ``(3,)`` centre of the printed face in the tool-centre (TCP) frame, m.
+        quat: ``(4,)`` wxyz rotation of the *face frame* in the TCP frame. Face frame (OpenCV's
+            board convention): x along the PNG's columns (left to right), y along its rows (top
+            to bottom), z into the board, so the printed face is seen by a camera looking along
+            +z.
+        thickness: of the box, m (it extends behind the face, along +z of the face frame).
+    """
+
+    texture: str
+    size: tuple[float, float]
+    pos: tuple[float, float, float]
+    quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    thickness: float = 0.003
+
+    def __post_init__(self):
+        if not Path(self.texture).is_file():
+            raise FileNotFoundError(f"calibration board texture {self.texture} does not exist")
+        if len(self.size) != 2 or min(self.size) <= 0 or self.thickness <= 0:
+            raise ValueError(f"calibration board size {self.size} and thickness {self.thickness} must be positive")
+
+
+# MuJoCo maps a 2-D texture on a box's +z face with the image's columns along the geom's +x and
+# its rows along the geom's -y; the face frame (x right, y down, z into the board) is the geom
+# frame turned half a turn about x, its +z face being the printed one (checked on rendered images:
+# the board is detected, at the pose this gives, to 0.2 px).
+_FACE_IN_GEOM = np.diag([1.0, -1.0, -1.0])
+
+
+def _board_xml(board: CalibrationBoard) -> tuple[str, str]:
+    """(asset XML, geom XML) of a calibration board; the geom goes in a body at the TCP site's frame."""
+    R_tf = quat_to_mat(np.asarray(board.quat, dtype=np.float64))
+    R_tg = R_tf @ _FACE_IN_GEOM.T  # geom axes in the TCP frame
+    w, h, t = float(board.size[0]), float(board.size[1]), float(board.thickness)
+    centre = np.asarray(board.pos, dtype=np.float64) + R_tf @ np.array([0.0, 0.0, t / 2])
+    asset = (f'<texture name="calibration_board" type="2d" file="{Path(board.texture).resolve()}"/>'
+             '<material name="calibration_board" texture="calibration_board" texrepeat="1 1" '
+             'texuniform="false" specular="0" shininess="0" reflectance="0" emission="0.25"/>')
+    geom = (f'<geom name="calibration_board" type="box" size="{w / 2:.9g} {h / 2:.9g} {t / 2:.9g}" '
+            f'pos="{_fmt9(centre)}" quat="{_fmt9(mat_to_quat(R_tg))}" material="calibration_board" '
+            'contype="0" conaffinity="0" group="2" mass="0"/>')
+    return asset, geom
+
+
+def _fmt9(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+
+
+def _attach_board(body_xml: str, tcp_site: str, geom: str) -> str:
+    """Insert ``geom`` in a child body of the TCP site's parent at the site's own frame (its
+    ``pos`` / ``quat`` / ``euler`` attributes copied verbatim, so MuJoCo gives both one frame)."""
+    m = re.search(rf'<site\s+name="{re.escape(tcp_site)}"([^>]*)/>', body_xml)
+    if m is None:
+        raise ValueError(f"no <site name={tcp_site!r}> in the robot's body XML to attach the calibration board to")
+    frame = " ".join(f'{k}="{v}"' for k, v in re.findall(r'(pos|quat|euler|axisangle|xyaxes|zaxis)="([^"]*)"',
+                                                        m.group(1)))
+    body = f'<body name="calibration_board" {frame}>{geom}</body>'
+    return body_xml[:m.start()] + body + body_xml[m.start():]
 
 
 def _fmt(v) -> str:
@@ -214,6 +287,7 @@ def build_scene_xml(
     fixture: FixtureSpec = FixtureSpec(),
     cameras: tuple[CameraSpec, ...] = DEFAULT_CAMERAS,
     shape_variants: dict[str, str] | None = None,
+    calibration_board: CalibrationBoard | None = None,
 ) -> str:
     """MJCF text of the whole scene.
 
@@ -224,6 +298,8 @@ def build_scene_xml(
         fixture: the corner fixture.
         cameras: static cameras; a ``wrist`` camera is always added on the hand.
         shape_variants: ``{part name: variant}`` (:mod:`qdp.sim.shapes`), e.g. a twisted leg.
+        calibration_board: a board rendered on the hand (:class:`CalibrationBoard`); None (the
+            default) leaves the scene as it is.
     """
     variants = dict(shape_variants or {})
     for name, v in variants.items():
@@ -286,6 +362,10 @@ def build_scene_xml(
         f'<camera name="{WRIST_CAMERA}" pos="0.07 0 0.13" quat="0 0.1305262 -0.9914449 0" fovy="70"/>'
         '<site name="panda_tcp"',
     )
+    board_asset = ""
+    if calibration_board is not None:
+        board_asset, board_geom = _board_xml(calibration_board)
+        body_xml = _attach_board(body_xml, robot.tcp_site, board_geom)
     arm_motors = "\n".join(
         f'<motor name="{j}_motor" joint="{j}" ctrllimited="true" ctrlrange="{-lim} {lim}"/>'
         for j, lim in zip(robot.arm_joints, robot.torque_limits)
@@ -320,7 +400,7 @@ def build_scene_xml(
     <material name="wood" rgba="0.86 0.72 0.52 1"/>
     <material name="leg" rgba="0.93 0.88 0.78 1"/>
     {robot.assets_xml}
-    {"".join(mesh_assets)}
+    {"".join(mesh_assets)}{board_asset}
   </asset>
   <worldbody>
     <light name="key" pos="0.4 -0.3 1.6" dir="0 0.15 -1" diffuse="0.7 0.7 0.7" castshadow="true"/>

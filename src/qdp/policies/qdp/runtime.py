@@ -249,6 +249,7 @@ class QdpPolicy:
         else:
             pts = torch.from_numpy(np.stack([np.asarray(self.cloud_source.cloud(clip_gripper_width(o)).points, dtype=np.float32)
                                              for o in obs_list])).to(self.device)
+            self._last_points = pts
             out = self.encoder.estimate(pts, torch.as_tensor(ee, dtype=torch.float32, device=self.device),
                                         torch.as_tensor(qa, device=self.device))
             if self.refiner is not None:
@@ -409,6 +410,19 @@ class QdpPolicy:
 
     def act(self, obs: dict, query: Query) -> np.ndarray:
         return self.act_batch([obs], [query], [0])[0]
+
+    def last_estimate(self, env: int = 0) -> dict | None:
+        """The states estimated at environment ``env``'s latest step (``part_pos``, ``part_rot``,
+        ``contact_pos``, ``ee``; numpy), None before its first step: for logs and safety checks."""
+        return self.slots[env].last
+
+    def last_cloud(self, env: int = 0) -> np.ndarray | None:
+        """``(N, 3)`` the encoder's cloud of the latest :meth:`estimate` batch's entry ``env``
+        (world m), None for QDP-A or before a step."""
+        pts = getattr(self, "_last_points", None)
+        if pts is None or env >= len(pts):
+            return None
+        return pts[env].detach().cpu().numpy()
 
     # -------------------------------------------------------------- terminal
     def done(self, obs: dict, query: Query, env: int = 0) -> bool:
