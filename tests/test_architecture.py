@@ -67,6 +67,7 @@ OPTIONAL_EXTRAS = {
     "open3d": "point-cloud viewers",
     "plotly": "figures, optional for the base install",
     "cv2": "OpenCV's ChArUco detector and hand-eye solver for qdp calibrate",
+    "pyarrow": "LeRobot dataset export / import (qdp export lerobot)",
     "kortex_api": "Kinova's Kortex Python API (a wheel from Kinova, not on the package index)",
 }
 

@@ -195,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     from qdp.cli import calibrate as _calibrate
     from qdp.cli import deploy as _deploy
     from qdp.cli import eval as _eval
+    from qdp.cli import export as _export
     from qdp.cli import plan as _plan
     from qdp.cli import pointcloud as _pointcloud
     from qdp.cli import report as _report
@@ -203,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     _calibrate.register(sub)
     _deploy.register(sub)
     _eval.register(sub)
+    _export.register(sub)
     _plan.register(sub)
     _pointcloud.register(sub)
     _report.register(sub)

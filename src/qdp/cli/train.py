@@ -3,6 +3,12 @@
 A policy folder holds one sub-folder per model: ``encoder/`` and ``decoder_<skill>/``, each a run
 folder (``config.json``, ``metrics.jsonl``, ``checkpoints/``, ``model/``) that resumes when the
 command is run again.
+
+On several GPUs (or CPU processes) the same command runs under a launcher, one process per device
+(:mod:`qdp.training.loop` says how batch, learning rate and precision behave)::
+
+    accelerate launch --multi_gpu --num_processes 2 -m qdp.cli.main train decoder --store S --preset paper
+    torchrun --nproc_per_node 2 -m qdp.cli.main train decoder --store S --preset paper
 """
 
 from __future__ import annotations
@@ -16,7 +22,16 @@ from qdp.assembly.skills import Skill
 
 def _overrides(args) -> dict:
     return {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
-            "device": args.device, "num_workers": args.workers, "threads": args.threads}
+            "device": args.device, "num_workers": args.workers, "threads": args.threads,
+            "grad_accum": args.grad_accum, "distributed": args.distributed, "mixed_precision": args.mixed_precision}
+
+
+def _report(obj) -> None:
+    """Print the result once: under a multi-process launcher only rank 0 prints."""
+    from qdp.training.loop import process_rank
+
+    if process_rank() == 0:
+        print(json.dumps(obj, indent=1))
 
 
 def _cmd_encoder(args: argparse.Namespace) -> int:
@@ -34,7 +49,7 @@ def _cmd_encoder(args: argparse.Namespace) -> int:
     res = train_encoder(args.store, Path(args.out) / "encoder", cfg, override(p.encoder_train, **_overrides(args)),
                         resume=not args.no_resume, progress=not args.quiet, extra_stores=args.extra_store or [],
                         extra_fraction=args.extra_fraction, init=args.init, extra_bound=args.extra_bound)
-    print(json.dumps(res.__dict__, indent=1))
+    _report(res.__dict__)
     return 0
 
 
@@ -52,7 +67,7 @@ def _cmd_decoder(args: argparse.Namespace) -> int:
                             override(p.decoder_train_for(sk), **_overrides(args)), resume=not args.no_resume,
                             progress=not args.quiet)
         out[sk] = res.__dict__
-    print(json.dumps(out, indent=1))
+    _report(out)
     return 0
 
 
@@ -69,12 +84,13 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
     name = args.model if skills is None else f"{args.model}_{args.skill}"
     res = train_baseline(args.model, args.store, Path(args.out) / name, cfg, override(tcfg, **_overrides(args)),
                          resume=not args.no_resume, progress=not args.quiet, skills=skills)
-    print(json.dumps(res.__dict__, indent=1))
+    _report(res.__dict__)
     return 0
 
 
 def register(sub) -> None:
     from qdp.policies.qdp.config import FRAMES, POOLS, PRESETS, ROTATIONS
+    from qdp.training.config import DISTRIBUTED, MIXED_PRECISION
 
     t = sub.add_parser("train", help="train QDP's encoder or skill decoders from a demonstration store")
     tsub = t.add_subparsers(dest="model", required=True)
@@ -91,7 +107,17 @@ def register(sub) -> None:
         q.add_argument("--seed", type=int, default=None)
         q.add_argument("--device", default=None, help="auto (GPU when present) | cpu | cuda | cuda:1")
         q.add_argument("--workers", type=int, default=None, help="data-loader worker processes")
-        q.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+        q.add_argument("--threads", type=int, default=None, help="torch CPU threads (per process)")
+        q.add_argument("--grad-accum", type=int, default=None, metavar="N",
+                       help="micro-batches per optimiser step (default 1); effective batch = batch size x "
+                            "processes x N; the learning rate is not scaled (pass --lr)")
+        q.add_argument("--distributed", default=None, choices=list(DISTRIBUTED),
+                       help="auto (default): Hugging Face accelerate when started by `accelerate launch` / torchrun "
+                            "with several processes or with --mixed-precision; accelerate: always; none: the plain "
+                            "single-device loop")
+        q.add_argument("--mixed-precision", default=None, choices=list(MIXED_PRECISION),
+                       help="no (default) | bf16 (GPUs that support it) | fp16 (GPU, with loss scaling); "
+                            "through accelerate")
         q.add_argument("--no-resume", action="store_true", help="start from scratch even if the run folder holds checkpoints (they are overwritten)")
         q.add_argument("--quiet", action="store_true")
 
