@@ -7,6 +7,13 @@
 Weights are stored in float16 (half the size; the models load them into float32). The manifest
 records, per model, the command that trains it, its training step, size and the
 SHA-256 of its weights, so a user can reproduce or verify what ships in the repository.
+
+Then make the folder a Hugging Face Hub model repository (model card and config.json, from the
+evaluations of these exact weights), as for the shipped models::
+
+    qdp export hub checkpoints/qdp_cpu_square_table --results results/eval/sq5/qdp-shipped.json \
+        results/eval/sq5/qdp-shipped-icp.json results/eval/rendered/qdp-shipped-icp.json \
+        --notes docs/model_cards/qdp_cpu_square_table.md
 """
 
 from __future__ import annotations

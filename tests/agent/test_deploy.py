@@ -16,7 +16,7 @@ import pytest
 
 from qdp.agent.deploy import DeployConfig, Deployment, sim_judge
 from qdp.assembly.skills import Query, Skill
-from qdp.assembly.transforms import quat_to_mat, rot6d_action
+from qdp.assembly.transforms import mat_from_rot6d, quat_to_mat, rot6d_action
 from qdp.expert.policy import ExpertPolicy
 from qdp.perception.frames import FrameSet
 from qdp.robot.log import DeployLog, read_log, summarize_log
@@ -319,3 +319,61 @@ def test_the_shipped_models_and_the_planner_run_on_the_rig_path_without_the_trut
     with np.load(tmp_path / "log" / "frames" / "000005.npz") as z:
         assert z["cloud"].shape == (low.encoder.cfg.n_points, 3)
     json.dumps(rec.as_dict())
+
+
+class RecordingEnv:
+    """An env wrapper keeping every action it is given."""
+
+    def __init__(self, env):
+        self.env, self.unwrapped, self.actions = env, env.unwrapped, []
+
+    def reset(self, **kw):
+        self.actions = []
+        return self.env.reset(**kw)
+
+    def step(self, a):
+        self.actions.append(np.array(a, dtype=np.float64))
+        return self.env.step(a)
+
+
+@pytest.mark.slow
+def test_a_simulated_deployment_makes_the_same_calls_as_the_rendered_hierarchy_evaluation():
+    """``qdp deploy --arm sim --rig sim`` and ``qdp eval-hierarchy --cloud rendered`` run the same
+    loop: on the same seed, models and planner, the same queries and the same commands (to the
+    rounding of the 6-D rotation's round trip through a rotation matrix), as long as the safety
+    filter has nothing to clip."""
+    import torch
+
+    from qdp.agent.deploy import low_level_for, planner_for
+    from qdp.agent.hierarchy import AgentConfig, HierarchicalAgent
+    from qdp.evaluation.deployable import observer_factory
+    from qdp.planner.rules import RuleBasedPlanner
+
+    torch.set_num_threads(1)
+    steps = 20
+    env = RecordingEnv(AssemblyEnv(furniture="one_leg", randomness="med", max_episode_steps=10**7))
+    spec = env.unwrapped.furniture
+    low = low_level_for(spec, "checkpoints/qdp_cpu_square_table")
+    agent = HierarchicalAgent(planner_for(spec, low, RuleBasedPlanner()), low,
+                              AgentConfig(max_steps=steps, max_failures=30), make_observer=observer_factory("rendered"))
+    ep = agent.run_episode(env, 20000)
+    a_eval = list(env.actions)
+
+    arm, rig = SimArm(env), SimRig(env)
+    arm.reset(20000)
+    low = low_level_for(spec, "checkpoints/qdp_cpu_square_table")
+    dep = Deployment(arm, rig, planner_for(spec, low, RuleBasedPlanner()), low, rig.sim_calibration().stabilize_target,
+                     SafetyConfig(), DeployConfig(max_steps=steps))
+    rec = dep.run(20000)
+    a_dep = list(env.actions)
+    env.env.close()
+    assert [q.name for q in ep.queries] == [q["name"] for q in rec.queries]
+    assert rec.safety["step"] == rec.safety["rotation"] == rec.safety["workspace"] == 0
+    n = min(len(a_eval), len(a_dep))
+    assert n >= steps
+
+    def applied(a):  # what the env applies: position, the rotation the 6-D vector stands for, grip
+        return np.concatenate([a[:3], mat_from_rot6d(a[3:9]).ravel(), a[9:]])
+
+    np.testing.assert_allclose(np.stack([applied(a) for a in a_dep[:n]]),
+                               np.stack([applied(a) for a in a_eval[:n]]), atol=1e-6)

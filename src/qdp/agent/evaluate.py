@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from qdp.agent.hierarchy import OUTCOMES
-from qdp.common.procs import worker_pool
+from qdp.common.procs import check_ray_address, executor
 from qdp.evaluation.deployable import check_cloud, observer_factory
 from qdp.evaluation.episode_log import EpisodeLog, append_record, log_folder, write_results
 from qdp.evaluation.harness import legacy_ignore
@@ -47,7 +47,10 @@ class HierarchyEvalConfig:
             ``model`` / ``base_url`` (OpenAI-compatible server; the key from ``$OPENAI_API_KEY``).
         episodes, seed: episodes ``seed, seed+1, ...``.
         max_queries, max_steps, max_failures: per-episode budgets (:class:`~qdp.agent.hierarchy.AgentConfig`).
-        workers: processes (one environment each).
+        workers: processes (one environment each); on Ray, actors.
+        ray: run the episodes on a Ray cluster at this address (``auto``, ``HOST:PORT``,
+            ``local:N``; :func:`qdp.common.procs.parse_ray_address`) instead of local processes;
+            execution only, like ``workers``.
         pose_refine: QDP: ``"icp"`` fits the parts' meshes to the cloud from the encoder's
             estimates (:mod:`qdp.policies.qdp.refine`); None keeps the encoder's estimates.
         cloud: where the low level's cloud comes from (:mod:`qdp.evaluation.deployable`):
@@ -70,8 +73,10 @@ class HierarchyEvalConfig:
     workers: int = 2
     pose_refine: str | None = "icp"
     cloud: str = "synthetic"
+    ray: str | None = None
 
     def __post_init__(self):
+        check_ray_address(self.ray)
         if self.furniture not in ("square_table", "one_leg"):
             raise ValueError(f"unknown furniture {self.furniture!r}; choose square_table or one_leg")
         if self.backend not in ("offline", "openai"):
@@ -157,8 +162,8 @@ def summarize(cfg: HierarchyEvalConfig, episodes: list[dict]) -> dict:
 LOG_LEGACY = {"cloud": "synthetic"}
 """Fields older logs lack, with the value they were run with (every log before the setting was synthetic)."""
 
-LOG_IGNORE = ("workers", "checkpoints")
-"""Configuration fields that do not make a log foreign: execution (workers) and the model
+LOG_IGNORE = ("workers", "ray", "checkpoints")
+"""Configuration fields that do not make a log foreign: execution (workers, ray) and the model
 folder's path (the models' checksums in the provenance decide, wherever the folder lies)."""
 
 
@@ -181,9 +186,9 @@ def evaluate_hierarchy(cfg: HierarchyEvalConfig, out: str | Path, progress: bool
             bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), desc=f"hierarchy {cfg.furniture}",
                        dynamic_ncols=True)
         w = max(1, min(cfg.workers, len(todo)))
-        with worker_pool(w, _init_worker, (asdict(cfg),),
-                         what=f"{log_folder(out)} keeps the recorded episodes; run the same command again "
-                              "to resume") as (ex, stop):
+        with executor(w, _init_worker, (asdict(cfg),),
+                      what=f"{log_folder(out)} keeps the recorded episodes; run the same command again "
+                           "to resume", ray=cfg.ray) as (ex, stop):
             from concurrent.futures import as_completed
 
             futs = [ex.submit(_run_one, s) for s in todo]

@@ -18,7 +18,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      hold_until_at_hole=args.hold_until_at_hole,
                      pose_refine=None if args.pose_refine == "none" else args.pose_refine,
                      jit=args.jit, row=None if args.row == "none" else args.row, cloud=args.cloud,
-                     termination=args.termination, done_progress=args.done_progress)
+                     termination=args.termination, done_progress=args.done_progress, ray=args.ray)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -39,7 +39,7 @@ def _cmd_eval_hierarchy(args: argparse.Namespace) -> int:
                               seed=args.seed, max_queries=args.max_queries, max_steps=args.max_steps,
                               max_failures=args.max_failures,
                               pose_refine=None if args.pose_refine == "none" else args.pose_refine,
-                              workers=args.workers, cloud=args.cloud)
+                              workers=args.workers, cloud=args.cloud, ray=args.ray)
     out = args.out or f"results/hierarchy/{cfg.low_level}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate_hierarchy(cfg, out, progress=not args.quiet)
     print(json.dumps({"legs_assembled_at_least": res["legs_assembled_at_least"], "task_success": res["task_success"],
@@ -76,6 +76,10 @@ def register(sub) -> None:
     h.add_argument("--max-failures", type=int, default=4,
                    help="end an episode after this many failed skills in a row (simulator's verdict)")
     h.add_argument("--workers", type=int, default=2)
+    h.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
+                        "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to start a "
+                        "local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
     h.add_argument("--out", default=None, help="results JSON (default results/hierarchy/<low>_<furniture>_<rand>.json)")
     h.add_argument("--quiet", action="store_true")
     h.add_argument("--pose-refine", default="icp", choices=["icp", "icp-rig", "none"],
@@ -107,6 +111,10 @@ def register(sub) -> None:
     e.add_argument("--envs", type=int, default=10, help="environments stepped together per worker (paper: 10)")
     e.add_argument("--workers", type=int, default=2, help="worker processes (execution only: a resumed "
                                                           "evaluation may use another number)")
+    e.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
+                        "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to start a "
+                        "local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
     e.add_argument("--seed", type=int, default=20_000, help="repetition s uses seeds seed + 1000 s + r")
     e.add_argument("--breakdown", default=None, choices=["shape", "order", "tabletop"])
     e.add_argument("--checkpoint-step", type=int, default=None, help="evaluate the EMA weights of checkpoint step N")

@@ -1,11 +1,13 @@
-"""``qdp export`` and ``qdp import``: demonstration stores in other frameworks' formats.
+"""``qdp export`` and ``qdp import``: demonstration stores in other frameworks' formats, models for the Hub.
 
 - ``qdp export lerobot STORE OUT [--no-video] [--camera front] [--size 320x240] [--fps 10]
   [--episodes 0-9,12] [--tasks query|episode]``: a LeRobot v3.0 dataset
+- ``qdp export hub FOLDER [--results R.json ...]``: a policy folder's model card and config.json
+  (:mod:`qdp.evaluation.model_card`), ready to upload to the Hugging Face Hub as it is
 - ``qdp import lerobot DATASET OUT``: a LeRobot v3.0 dataset (as ``qdp export lerobot`` writes it)
   into a new store
 
-Both need pyarrow, the optional extra ``lerobot``. Wired in by ``qdp.cli.main`` through :func:`register`.
+The LeRobot commands need pyarrow, the optional extra ``lerobot``. Wired in by ``qdp.cli.main`` through :func:`register`.
 """
 
 from __future__ import annotations
@@ -61,6 +63,21 @@ def _cmd_import_lerobot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export_hub(args: argparse.Namespace) -> int:
+    from qdp.evaluation.model_card import export_hub
+
+    notes = None
+    if args.notes:
+        try:
+            with open(args.notes) as f:
+                notes = f.read()
+        except OSError as e:
+            raise ValueError(f"--notes {args.notes}: {e.strerror}; give a readable Markdown file") from None
+    print(json.dumps(export_hub(args.folder, args.results, name=args.name, notes=notes, license=args.license),
+                     indent=1))
+    return 0
+
+
 def register(subparsers) -> None:
     """Add ``qdp export lerobot`` and ``qdp import lerobot`` to an argparse sub-parsers object."""
     ep = subparsers.add_parser("export", help="write a demonstration store in another framework's format")
@@ -82,6 +99,15 @@ def register(subparsers) -> None:
                         "one per episode ('assemble one_leg')")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_export_lerobot)
+    h = esub.add_parser("hub", help="make a folder of qdp models a Hugging Face Hub model repository: a model card "
+                                    "(README.md) and config.json beside the weights (nothing is uploaded)")
+    h.add_argument("folder", help="the policy folder (encoder/, decoder_<skill>/), e.g. checkpoints/qdp_cpu_square_table")
+    h.add_argument("--results", nargs="*", default=[],
+                   help="qdp eval results JSON files made by exactly these weights (their provenance's checksums)")
+    h.add_argument("--name", default=None, help="the card's title (default: the folder's name)")
+    h.add_argument("--notes", default=None, help="a Markdown file appended to the card's limitations")
+    h.add_argument("--license", default="mit")
+    h.set_defaults(func=_cmd_export_hub)
 
     ip = subparsers.add_parser("import", help="read another framework's dataset into a new demonstration store")
     isub = ip.add_subparsers(dest="format", required=True)

@@ -68,7 +68,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     check_out_path(args.out)  # StoreError (exit 2) for a regular file or a folder of other files
     cfg = CollectConfig(
         furniture=args.furniture, randomness=args.randomness, episodes=args.episodes, seed=args.seed,
-        workers=args.workers, keep_failed=args.keep_failed,
+        workers=args.workers, keep_failed=args.keep_failed, ray=args.ray,
         jitter=JitterConfig(pos=args.jitter_pos, yaw=float(np.deg2rad(args.jitter_yaw_deg)), enabled=not args.no_jitter),
     )
     summary = collect(cfg, args.out, progress=not args.quiet)
@@ -82,7 +82,7 @@ def _cmd_collect_states(args: argparse.Namespace) -> int:
     cfg = StateCollectConfig(policy_dir=args.policy_dir, encoder_dir=args.encoder_dir, furniture=args.furniture,
                              randomness=args.randomness, episodes=args.episodes, seed=args.seed, envs=args.envs,
                              workers=args.workers, chunk=args.chunk, expert_prefix=not args.no_expert_prefix,
-                             cloud=args.cloud)
+                             cloud=args.cloud, ray=args.ray)
     summary = collect_states(cfg, args.out, progress=not args.quiet)
     print(json.dumps(summary, indent=2))
     return 0
@@ -145,6 +145,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--randomness", default="med", choices=["low", "med", "high"])
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode k uses seed + k")
     c.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    c.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
+                        "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to start a "
+                        "local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
     c.add_argument("--out", required=True, help="store folder (created, or resumed when it exists)")
     c.add_argument("--keep-failed", action="store_true", help="also store episodes whose task failed")
     c.add_argument("--jitter-pos", type=float, default=0.001, help="per-step jitter of part positions, m")
@@ -163,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     cs.add_argument("--seed", type=int, default=30000, help="first seed (keep apart from evaluation seeds, 20000+)")
     cs.add_argument("--envs", type=int, default=5, help="environments per worker, batched inference")
     cs.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    cs.add_argument("--ray", default=None, metavar="ADDRESS",
+                    help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
+                         "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to start a "
+                         "local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
     cs.add_argument("--chunk", type=int, default=10,
                     help="episodes a worker rolls out at a time, stored together when it returns (a kill loses the "
                          "chunks in flight); each chunk's policy draws its noise from its first seed")

@@ -27,7 +27,7 @@ import numpy as np
 from qdp.assembly.furniture import FURNITURE
 from qdp.assembly.transforms import mat_from_rot6d, mat_to_quat, quat_to_mat
 from qdp.common.checks import Checker
-from qdp.common.procs import Stopped, StopOnSignals, end_pool, worker_init
+from qdp.common.procs import Stopped, StopOnSignals, check_ray_address, end_pool, ray_pool, worker_init
 from qdp.data.store import DemoStore, DemoWriter, check_out_path
 from qdp.expert.config import EXPERT_VERSION
 from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
@@ -54,7 +54,9 @@ class JitterConfig:
 @dataclass(frozen=True)
 class CollectConfig:
     """A collection: ``episodes`` kept episodes of ``furniture`` at ``randomness``, from seed
-    ``seed`` on (episode ``k``: ``seed + k``), by ``workers`` processes."""
+    ``seed`` on (episode ``k``: ``seed + k``), by ``workers`` processes (or, with ``ray`` an
+    address, ``workers`` Ray actors: :func:`qdp.common.procs.ray_pool`; execution only, as
+    ``workers``: the store records neither)."""
 
     furniture: str = "square_table"
     randomness: str = "med"
@@ -64,8 +66,10 @@ class CollectConfig:
     keep_failed: bool = False
     jitter: JitterConfig = JitterConfig()
     robot: str = "panda"
+    ray: str | None = None
 
     def __post_init__(self):
+        check_ray_address(self.ray)
         with Checker(self) as c:
             c.one_of("furniture", FURNITURE)
             c.one_of("randomness", LEVELS)
@@ -189,9 +193,25 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
             attempted, kept, steps_total, successes = _commit(writer, cfg, steps, info, bar, t0,
                                                               attempted, kept, steps_total, successes)
 
+    def run_pool(pool):
+        inflight = set()
+        while writer.n_episodes < cfg.episodes or inflight:
+            while writer.n_episodes + len(inflight) < cfg.episodes + (workers - 1) \
+                    and len(inflight) < 2 * workers and writer.n_episodes < cfg.episodes:
+                inflight.add(pool.submit(_worker, (cfg, next(gen))))
+            finished, inflight = wait(inflight, return_when=FIRST_COMPLETED)
+            for f in finished:
+                steps, info = f.result()
+                if writer.n_episodes >= cfg.episodes:
+                    continue  # target reached by episodes that finished first
+                commit(steps, info)
+
     try:
         with stop:
-            if workers == 1:
+            if cfg.ray is not None:
+                with ray_pool(workers, address=cfg.ray) as pool:  # any exception kills the actors
+                    run_pool(pool)
+            elif workers == 1:
                 while writer.n_episodes < cfg.episodes:
                     commit(*record_episode(cfg, next(gen)))
             else:
@@ -199,17 +219,7 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> dict:
                 pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=worker_init,
                                            initargs=(os.getpid(),))
                 try:
-                    inflight = set()
-                    while writer.n_episodes < cfg.episodes or inflight:
-                        while writer.n_episodes + len(inflight) < cfg.episodes + (workers - 1) \
-                                and len(inflight) < 2 * workers and writer.n_episodes < cfg.episodes:
-                            inflight.add(pool.submit(_worker, (cfg, next(gen))))
-                        finished, inflight = wait(inflight, return_when=FIRST_COMPLETED)
-                        for f in finished:
-                            steps, info = f.result()
-                            if writer.n_episodes >= cfg.episodes:
-                                continue  # target reached by episodes that finished first
-                            commit(steps, info)
+                    run_pool(pool)
                 except BaseException:
                     end_pool(pool)
                     raise

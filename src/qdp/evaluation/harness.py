@@ -37,7 +37,7 @@ from qdp.rollout.runner import SKILL_NAMES, default_setup, run_lockstep
 from qdp.assembly.skills import NO_CONTACT, Query
 from qdp.assembly.furniture import FURNITURE
 from qdp.common.checks import Checker
-from qdp.common.procs import worker_pool
+from qdp.common.procs import check_ray_address, executor, worker_pool
 from qdp.common.files import read_jsonl
 from qdp.common.video import VideoWriter, caption
 from qdp.evaluation.deployable import CLOUDS, observer_factory
@@ -110,8 +110,13 @@ class EvalConfig:
     ``qdp``, ``qdp_wo_query``, ...; ``qdp report table`` finds rows by it). Default: from the
     default name (:data:`DEFAULT_ROWS`), else none (a row of its own, after the paper's)."""
     extra: dict = field(default_factory=dict)
+    ray: str | None = None
+    """Run the roll-outs on a Ray cluster at this address (``auto``, ``HOST:PORT``, ``local:N``:
+    :func:`qdp.common.procs.parse_ray_address`) instead of ``workers`` local processes (on Ray:
+    ``workers`` actors, each given batches of ``envs`` seeds); execution only, like ``workers``."""
 
     def __post_init__(self):
+        check_ray_address(self.ray)
         with Checker(self) as c:
             c.require("policy", self.policy in POLICIES,
                       f"{self.policy!r}: unknown policy; choose one of {list(POLICIES)}")
@@ -238,6 +243,18 @@ def _kicker(cfg: EvalConfig, base: str):
 
 def _worker(args) -> int:
     cfg_d, seeds, part = args
+    return _roll(cfg_d, seeds, lambda rec: append_record(part, rec))
+
+
+def _ray_worker(cfg_d: dict, seeds: list[tuple[int, int]]) -> list[dict]:
+    """On Ray: the records of one batch of seeds, returned (the main process appends them to the
+    log: the log folder need not be on a file system the cluster's nodes share)."""
+    out: list[dict] = []
+    _roll(cfg_d, seeds, out.append)
+    return out
+
+
+def _roll(cfg_d: dict, seeds: list[tuple[int, int]], emit) -> int:
     import torch
 
     torch.set_num_threads(1)
@@ -247,7 +264,7 @@ def _worker(args) -> int:
     rep_of = dict((sd, rep) for rep, sd in seeds)
 
     def record(res):
-        append_record(part, {**res.as_dict(), "repetition": rep_of[res.seed]})
+        emit({**res.as_dict(), "repetition": rep_of[res.seed]})
 
     run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),
                  make_policy_factory(cfg, spec, variants and "twisted"), [sd for _, sd in seeds],
@@ -369,8 +386,8 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
     return [r.as_dict() for r in results]
 
 
-LOG_IGNORE = ("envs", "workers", "name", "label", "row", "policy_dir", "encoder_dir", "rollouts", "repetitions")
-"""Configuration fields that do not make a log foreign: execution (envs, workers), presentation
+LOG_IGNORE = ("envs", "workers", "ray", "name", "label", "row", "policy_dir", "encoder_dir", "rollouts", "repetitions")
+"""Configuration fields that do not make a log foreign: execution (envs, workers, ray), presentation
 (a row's name and label only present it: renaming a row resumes its episodes), the model
 folders' paths (the models' checksums in the provenance decide, wherever the folders lie) and
 the row's size: an episode is named by its repetition and seed (``seed + 1000 s + r``), the same
@@ -394,6 +411,34 @@ def legacy_ignore(folder: Path, cfg, legacy: dict | None = None) -> tuple[str, .
     return tuple(k for k, meant in legacy.items() if theirs.get(k) is None and getattr(cfg, k) == meant)
 
 
+def _evaluate_on_ray(cfg: EvalConfig, log: EpisodeLog, todo: list, n_done: int, folder: Path, progress: bool) -> None:
+    """The roll-outs ``todo`` on Ray (:func:`qdp.common.procs.executor`): batches of ``cfg.envs``
+    seeds, each an actor's lockstep run, whose records the main process appends to one new part
+    of the log as each batch returns (an interruption loses the batches in flight)."""
+    from concurrent.futures import as_completed
+
+    (part,) = log.new_parts(1)
+    batches = [todo[i:i + cfg.envs] for i in range(0, len(todo), cfg.envs)]
+    w = max(1, min(cfg.workers, len(batches)))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(cfg.seeds()), initial=n_done, desc=f"eval {cfg.name} (ray)", dynamic_ncols=True)
+    with executor(w, what=f"{folder} keeps the recorded episodes; run the same command again to resume",
+                  ray=cfg.ray) as (ex, stop):
+        cfg_d = asdict(cfg)
+        for fu in as_completed([ex.submit(_ray_worker, cfg_d, b) for b in batches]):
+            records = fu.result()
+            with stop.commit():
+                for rec in records:
+                    append_record(part, rec)
+            if bar is not None:
+                bar.update(len(records))
+    if bar is not None:
+        bar.close()
+
+
 def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     """Run (or resume) the evaluation of one row and write its results JSON to ``out``."""
     out = Path(out)
@@ -403,7 +448,9 @@ def evaluate(cfg: EvalConfig, out: str | Path, progress: bool = True) -> dict:
     done = {(e["repetition"], e["seed"]) for e in log.records()}
     todo = [x for x in cfg.seeds() if x not in done]
     t0 = time.perf_counter()
-    if todo:
+    if todo and cfg.ray is not None:
+        _evaluate_on_ray(cfg, log, todo, len(done), folder, progress)
+    elif todo:
         w = max(1, min(cfg.workers, len(todo)))
         chunks = [todo[k::w] for k in range(w)]
         jobs = [(asdict(cfg), c, part) for c, part in zip(chunks, log.new_parts(w))]

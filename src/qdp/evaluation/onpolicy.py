@@ -35,7 +35,7 @@ import numpy as np
 
 from qdp.assembly.furniture import FURNITURE, get_furniture
 from qdp.common.checks import Checker
-from qdp.common.procs import worker_pool
+from qdp.common.procs import check_ray_address, executor
 from qdp.data.collect import append_row, empty_rows
 from qdp.data.sources import ONPOLICY_SOURCE
 from qdp.data.store import DemoStore, DemoWriter, StoreError
@@ -73,8 +73,13 @@ class StateCollectConfig:
     chunk: int = 10
     expert_prefix: bool = True
     cloud: str = "synthetic"
+    ray: str | None = None
+    """Roll the chunks out on a Ray cluster at this address (``auto``, ``HOST:PORT``, ``local:N``:
+    :func:`qdp.common.procs.parse_ray_address`) with ``workers`` actors; execution only (not in
+    :meth:`identity`)."""
 
     def __post_init__(self):
+        check_ray_address(self.ray)
         with Checker(self) as c:
             c.require("policy_dir", isinstance(self.policy_dir, str) and bool(self.policy_dir),
                       f"must name a folder of qdp train (--policy-dir), got {self.policy_dir!r}")
@@ -202,12 +207,13 @@ def collect_states(cfg: StateCollectConfig, out: str | Path, progress: bool = Tr
             if bar is not None:
                 bar.update(1)
 
-    if cfg.workers == 1 or len(chunks) <= 1:
+    if cfg.ray is None and (cfg.workers == 1 or len(chunks) <= 1):
         for c in chunks:
             commit(collect_chunk(cfg, c))
-    else:
-        with worker_pool(cfg.workers, what=f"{out} holds the committed chunks; run the same command again to "
-                                           "resume") as (pool, stop):
+    elif chunks:
+        w = cfg.workers if cfg.ray is None else min(cfg.workers, len(chunks))  # no idle actors
+        with executor(w, what=f"{out} holds the committed chunks; run the same command again to "
+                                        "resume", ray=cfg.ray) as (pool, stop):
             pending = list(chunks)
             inflight = set()
             while pending or inflight:
