@@ -268,4 +268,10 @@ def test_cli_parser():
     assert (a.arm, a.rig, a.poses, a.seed, a.board, a.report) == ("sim", "sim", 12, 0, None, None)
     assert a.func.__name__ == "_cmd_calibrate"
     with pytest.raises(SystemExit):
-        p.parse_args(["calibrate", "--arm", "kinova_gen3"])
+        p.parse_args(["calibrate", "--arm", "franka"])  # not an arm qdp calibrate drives
+    a = p.parse_args(["calibrate", "--arm", "kinova_gen3"])  # the hardware path; its rig is checked when it runs
+    with pytest.raises(ValueError, match="--arm kinova_gen3 --rig realsense"):
+        a.func(a)
+    a = p.parse_args(["calibrate", "--arm", "kinova_gen3", "--rig", "realsense"])
+    with pytest.raises(ValueError, match="--cameras-file"):
+        a.func(a)
