@@ -6,6 +6,14 @@ import argparse
 import json
 
 
+def add_ray_argument(parser) -> None:
+    """``--ray ADDRESS``, the same on every command that rolls out episodes (execution only)."""
+    parser.add_argument("--ray", default=None, metavar="ADDRESS",
+                        help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
+                             "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to "
+                             "start a local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from qdp.evaluation.harness import EvalConfig, evaluate, record_videos
 
@@ -76,10 +84,7 @@ def register(sub) -> None:
     h.add_argument("--max-failures", type=int, default=4,
                    help="end an episode after this many failed skills in a row (simulator's verdict)")
     h.add_argument("--workers", type=int, default=2)
-    h.add_argument("--ray", default=None, metavar="ADDRESS",
-                   help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
-                        "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to start a "
-                        "local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
+    add_ray_argument(h)
     h.add_argument("--out", default=None, help="results JSON (default results/hierarchy/<low>_<furniture>_<rand>.json)")
     h.add_argument("--quiet", action="store_true")
     h.add_argument("--pose-refine", default="icp", choices=["icp", "icp-rig", "none"],
@@ -111,10 +116,7 @@ def register(sub) -> None:
     e.add_argument("--envs", type=int, default=10, help="environments stepped together per worker (paper: 10)")
     e.add_argument("--workers", type=int, default=2, help="worker processes (execution only: a resumed "
                                                           "evaluation may use another number)")
-    e.add_argument("--ray", default=None, metavar="ADDRESS",
-                   help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
-                        "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to start a "
-                        "local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
+    add_ray_argument(e)
     e.add_argument("--seed", type=int, default=20_000, help="repetition s uses seeds seed + 1000 s + r")
     e.add_argument("--breakdown", default=None, choices=["shape", "order", "tabletop"])
     e.add_argument("--checkpoint-step", type=int, default=None, help="evaluate the EMA weights of checkpoint step N")

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from qdp.cli.eval import add_ray_argument
+
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from qdp.agent.demo import run_demo
@@ -145,10 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--randomness", default="med", choices=["low", "med", "high"])
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode k uses seed + k")
     c.add_argument("--workers", type=int, default=2, help="parallel worker processes")
-    c.add_argument("--ray", default=None, metavar="ADDRESS",
-                   help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
-                        "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to start a "
-                        "local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
+    add_ray_argument(c)
     c.add_argument("--out", required=True, help="store folder (created, or resumed when it exists)")
     c.add_argument("--keep-failed", action="store_true", help="also store episodes whose task failed")
     c.add_argument("--jitter-pos", type=float, default=0.001, help="per-step jitter of part positions, m")
@@ -167,10 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     cs.add_argument("--seed", type=int, default=30000, help="first seed (keep apart from evaluation seeds, 20000+)")
     cs.add_argument("--envs", type=int, default=5, help="environments per worker, batched inference")
     cs.add_argument("--workers", type=int, default=2, help="parallel worker processes")
-    cs.add_argument("--ray", default=None, metavar="ADDRESS",
-                    help="run the episodes on a Ray cluster (pip install 'qdp[ray]'): \"auto\" for a running cluster "
-                         "(ray start; $RAY_ADDRESS), HOST:PORT or ray://HOST:PORT for a cluster's head, \"local:N\" to start a "
-                         "local instance of N CPUs; --workers actors (execution only: the same seeds and results)")
+    add_ray_argument(cs)
     cs.add_argument("--chunk", type=int, default=10,
                     help="episodes a worker rolls out at a time, stored together when it returns (a kill loses the "
                          "chunks in flight); each chunk's policy draws its noise from its first seed")
