@@ -2,6 +2,8 @@
 
     python benchmarks/expert_quality.py --furniture square_table --randomness med --episodes 100 \\
         --workers 2 --out results/expert_quality_square_table_med.json
+    python benchmarks/expert_quality.py --robot kinova_gen3 --furniture one_leg --randomness med \\
+        --episodes 100 --out results/kinova/expert_quality_one_leg_med.json
 
 Each episode: reset with the seed, draw a random executable order with the same seed, run
 stabilize then grasp / insert / screw per leg (chained: a skill runs only after the previous
@@ -22,20 +24,20 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 
-def run_one(args: tuple[str, str, int]) -> dict:
-    furniture, randomness, seed = args
+def run_one(args: tuple[str, str, int, str]) -> dict:
+    furniture, randomness, seed, robot = args
     from qdp.rollout.runner import run_task
     from qdp.expert.policy import ExpertPolicy, random_assembly_order, task_queries
     from qdp.sim.env import AssemblyEnv
 
     global _ENV
-    key = (furniture, randomness)
+    key = (furniture, randomness, robot)
     if _ENV.get("key") != key:
-        _ENV = {"key": key, "env": AssemblyEnv(furniture=furniture, randomness=randomness)}
+        _ENV = {"key": key, "env": AssemblyEnv(furniture=furniture, randomness=randomness, robot=robot)}
     env = _ENV["env"]
     obs, _ = env.reset(seed=seed)
     order = random_assembly_order(env.furniture, np.random.default_rng(seed), parts=obs["parts"])
-    policy = ExpertPolicy(env.furniture, seed=seed)
+    policy = ExpertPolicy(env.furniture, seed=seed, robot=robot)
     res, _ = run_task(env, policy, task_queries(env.furniture, order), seed=seed, order=order, obs=obs)
     return res.as_dict()
 
@@ -75,10 +77,11 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0, help="first seed; episodes use seed, seed+1, ...")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--robot", default="panda", help="robot registry name (panda, kinova_gen3)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
 
-    jobs = [(args.furniture, args.randomness, args.seed + k) for k in range(args.episodes)]
+    jobs = [(args.furniture, args.randomness, args.seed + k, args.robot) for k in range(args.episodes)]
     t0 = time.perf_counter()
     if args.workers > 1:
         with get_context("forkserver").Pool(args.workers) as pool:
@@ -90,7 +93,9 @@ def main() -> None:
     result = {
         "benchmark": "expert_quality",
         "command": (f"python benchmarks/expert_quality.py --furniture {args.furniture} --randomness {args.randomness} "
-                    f"--episodes {args.episodes} --seed {args.seed} --workers {args.workers} --out {args.out}"),
+                    f"--episodes {args.episodes} --seed {args.seed} --workers {args.workers}"
+                    + (f" --robot {args.robot}" if args.robot != "panda" else "") + f" --out {args.out}"),
+        "robot": args.robot,
         "furniture": args.furniture,
         "randomness": args.randomness,
         "episodes": args.episodes,

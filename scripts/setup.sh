@@ -35,7 +35,7 @@ VPY=.venv/bin/python
 # 4. Pinned dependencies, then the asset packages without their (unneeded, uninstallable)
 #    dependencies, then qdp itself.
 "$VPY" -m pip install -q -r requirements/lock.txt
-"$VPY" -m pip install -q --no-deps furniture-bench==0.1 gymnasium-robotics==1.4.2
+"$VPY" -m pip install -q --no-deps furniture-bench==0.1 gymnasium-robotics==1.4.2 robosuite==1.5.2
 "$VPY" -m pip install -q --no-deps -e .
 #    The optional extras the tests exercise (RealSense over its software device, OpenCV for qdp calibrate);
 #    QDP_NO_EXTRAS=1 skips them (their tests then skip).

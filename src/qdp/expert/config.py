@@ -8,9 +8,11 @@ steps of 0.1 s, thresholds in metres). Changing any default changes the demonstr
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+from qdp.sim.robots import RobotSpec
 
 EXPERT_VERSION = 3
 """Bumped when the expert's behaviour changes; recorded in every demonstration store. 3: the
@@ -94,7 +96,8 @@ class ScrewTuning:
     reapproach_timeout: int = 12
     back_off: float = 0.05
     back_off_timeout: int = 10
-    q7_limit: float = 2.75  # rad, a margin inside the Panda's +-2.8973
+    q7_limit: float = 2.75  # rad, inside the wrist joint's range (ExpertPolicy: the robot's range - wrist_margin)
+    wrist_margin: float = 0.1473  # rad, kept from the wrist joint's limit (the Panda's 2.8973 -> 2.75)
     pad_clearance: float = 0.006  # m, pads kept above the tabletop's face (else the turn drags it)
     seated_deg: float = 8.0  # screwed tight: within this of the seated orientation
     max_direct_turn: float = float(np.deg2rad(150.0))  # rad, larger wrist turns to the grasp yaw go in two halves
@@ -121,6 +124,9 @@ class ExpertConfig:
         screw_turn: wrist turn per screw cycle (FurnitureBench: -(pi/2 + pi/36)).
         screw_press: how far the goal is pushed down while turning.
         max_retries: re-attempts of a failed grasp or insertion before giving up.
+        pad_below_tcp: the robot's finger pads reach this far below the tool centre, m (from
+            its :class:`~qdp.sim.robots.RobotSpec`; :class:`~qdp.expert.policy.ExpertPolicy`
+            sets it, and ``screw.q7_limit``, from the robot it is given).
         stabilize / grasp / insert / screw: each skill's own numbers.
     """
 
@@ -139,7 +145,16 @@ class ExpertConfig:
     screw_turn: float = -(np.pi / 2 + np.pi / 36)
     screw_press: float = 0.005
     max_retries: int = 3
+    pad_below_tcp: float = 0.050
     stabilize: StabilizeTuning = field(default_factory=StabilizeTuning)
     grasp: GraspTuning = field(default_factory=GraspTuning)
     insert: InsertTuning = field(default_factory=InsertTuning)
     screw: ScrewTuning = field(default_factory=ScrewTuning)
+
+
+def for_robot(config: ExpertConfig, robot: RobotSpec) -> ExpertConfig:
+    """``config`` with the numbers that belong to the robot taken from its spec: how far its pads
+    reach below the tool centre, and the wrist range the screw keeps inside (``q7_limit``: the
+    last joint's range less ``wrist_margin``; unlimited for a wrist that turns without limit)."""
+    limit = float("inf") if robot.wrist_limit is None else robot.wrist_limit - config.screw.wrist_margin
+    return replace(config, pad_below_tcp=robot.pad_below_tcp, screw=replace(config.screw, q7_limit=limit))

@@ -13,7 +13,7 @@ from qdp.assembly.transforms import yaw_of
 from qdp.expert.config import ExpertConfig
 from qdp.expert.machine import pose_of
 
-PAD_BELOW_TCP = 0.050  # m, lowest point of the Panda's finger pads below the tool centre
+PAD_BELOW_TCP = 0.050  # m, lowest point of the Panda's finger pads below the tool centre (its spec's pad_below_tcp)
 # Footprint swept by each finger as it closes (m), measured on the Panda's finger collision
 # geometry: from the open finger's outer face (66 mm from the tool centre along the closing
 # direction) in to where its pads meet the part, and 20 mm either side across.
@@ -75,13 +75,14 @@ def finger_room(footprints: list[np.ndarray], centre: np.ndarray, yaw: float, in
 
 
 def grasp_options(spec: FurnitureSpec, parts: np.ndarray, part: int,
-                  skip: set[int] | None = None) -> list[tuple[float, float, float]]:
+                  skip: set[int] | None = None, pad_below: float = PAD_BELOW_TCP) -> list[tuple[float, float, float]]:
     """Every candidate top-down grasp of leg ``part``: ``(room m, offset rad, tool yaw rad)``
     for the four face-aligned yaws and :data:`YAW_OFFSETS` around each; parts in ``skip``
-    (besides ``part`` itself) are treated as absent."""
+    (besides ``part`` itself) are treated as absent; ``pad_below``: the robot's pads reach this far
+    below the tool centre (:attr:`qdp.sim.robots.RobotSpec.pad_below_tcp`)."""
     T = pose_of(parts[part])
     grasp_z = (T @ np.array([0.0, ExpertConfig.grasp_above, 0.0, 1.0]))[2]
-    footprints = part_footprints(spec, parts, {part} | (skip or set()), grasp_z - PAD_BELOW_TCP)
+    footprints = part_footprints(spec, parts, {part} | (skip or set()), grasp_z - pad_below)
     inner = spec.parts[part].half_extents[0]
     leg_yaw = yaw_of(T[:3, :3])
     return [(finger_room(footprints, T[:3, 3], leg_yaw + k * np.pi / 2 + off, inner), float(off),
@@ -89,6 +90,7 @@ def grasp_options(spec: FurnitureSpec, parts: np.ndarray, part: int,
             for k in range(4) for off in YAW_OFFSETS]
 
 
-def grasp_room(spec: FurnitureSpec, parts: np.ndarray, part: int, skip: set[int] | None = None) -> float:
+def grasp_room(spec: FurnitureSpec, parts: np.ndarray, part: int, skip: set[int] | None = None,
+               pad_below: float = PAD_BELOW_TCP) -> float:
     """The most room (m) any candidate grasp of ``part`` leaves (:func:`grasp_options`)."""
-    return max(o[0] for o in grasp_options(spec, parts, part, skip))
+    return max(o[0] for o in grasp_options(spec, parts, part, skip, pad_below))

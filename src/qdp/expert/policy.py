@@ -7,13 +7,14 @@ import numpy as np
 
 from qdp.assembly.furniture import FurnitureSpec
 from qdp.assembly.skills import NO_CONTACT, Query, Skill
-from qdp.expert.config import ExpertConfig
+from qdp.expert.config import ExpertConfig, for_robot
 from qdp.expert.grasp import Grasp
 from qdp.expert.grasp_geometry import CLEARANCE_WANTED, grasp_room
 from qdp.expert.insert import Insert
 from qdp.expert.machine import SkillMachine
 from qdp.expert.screw import Screw
 from qdp.expert.stabilize import Stabilize
+from qdp.sim.robots import RobotSpec, get_robot
 
 MACHINES: dict[Skill, type[SkillMachine]] = {
     Skill.STABILIZE: Stabilize, Skill.GRASP: Grasp, Skill.INSERT: Insert, Skill.SCREW: Screw,
@@ -78,9 +79,14 @@ class ExpertPolicy:
         config: expert tuning.
         seed: seeds the expert's own noise (independent of the environment's).
         noise: apply FurnitureBench's goal and insertion noise (off for a clean baseline).
+        robot: the robot's registry name or spec: its pads' reach below the tool centre and its
+            wrist joint's range set ``config.pad_below_tcp`` and ``config.screw.q7_limit``.
     """
 
-    def __init__(self, spec: FurnitureSpec, config: ExpertConfig = ExpertConfig(), seed: int = 0, noise: bool = True):
+    def __init__(self, spec: FurnitureSpec, config: ExpertConfig = ExpertConfig(), seed: int = 0, noise: bool = True,
+                 robot: str | RobotSpec = "panda"):
+        self.robot = get_robot(robot) if isinstance(robot, str) else robot
+        config = for_robot(config, self.robot)
         self.spec, self.config = spec, config
         self.seed, self.noise = seed, noise
         self.reset()

@@ -8,7 +8,6 @@ import numpy as np
 
 from qdp.assembly import predicates as P
 from qdp.assembly.transforms import quat_to_mat, rot_z, wrap_angle, yaw_of
-from qdp.expert.grasp_geometry import PAD_BELOW_TCP
 from qdp.expert.machine import R_DOWN, SkillMachine, pose_of
 
 
@@ -34,7 +33,7 @@ class Screw(SkillMachine):
         g = self._grasp_point(obs)
         top = pose_of(obs["parts"][self.spec.part_id(self.spec.base)])
         face = top[2, 3] + self.spec.parts[self.spec.part_id(self.spec.base)].half_extents[1]
-        g[2] = max(g[2], face + PAD_BELOW_TCP + self.cfg.screw.pad_clearance)
+        g[2] = max(g[2], face + self.cfg.pad_below_tcp + self.cfg.screw.pad_clearance)
         return g
 
     def _screw_yaw(self, obs) -> float:

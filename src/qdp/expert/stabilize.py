@@ -8,7 +8,6 @@ import numpy as np
 
 from qdp.assembly import predicates as P
 from qdp.assembly.transforms import quat_to_mat, rot_z, wrap_angle, yaw_of
-from qdp.expert.grasp_geometry import PAD_BELOW_TCP
 from qdp.expert.machine import R_DOWN, SkillMachine, pose_of
 
 
@@ -35,7 +34,7 @@ class Stabilize(SkillMachine):
     def _press_z(self, obs) -> float:
         T = self._top(obs)
         face = T[2, 3] + self.spec.parts[self.part].half_extents[1]
-        return face - self.cfg.stabilize.press_depth + PAD_BELOW_TCP
+        return face - self.cfg.stabilize.press_depth + self.cfg.pad_below_tcp
 
     def update(self, obs: dict) -> None:
         Ph, c = self.Phase, self.cfg.stabilize

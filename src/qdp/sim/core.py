@@ -110,12 +110,17 @@ class AssemblySim:
         self.arm_dofs = m.jnt_dofadr[self.arm_joint_ids]
         self.finger_qpos = np.array([m.joint(j).qposadr[0] for j in self.robot.finger_joints])
         self.finger_dofs = np.array([m.joint(j).dofadr[0] for j in self.robot.finger_joints])
-        tree = np.concatenate([self.arm_dofs, self.finger_dofs])
+        # every joint of the gripper (the two slides, or a linkage's joints) and its open pose
+        self.gripper_qpos = np.array([m.joint(j).qposadr[0] for j in self.robot.linkage_joints])
+        self.gripper_dofs = np.array([m.joint(j).dofadr[0] for j in self.robot.linkage_joints])
+        tree = np.concatenate([self.arm_dofs, self.gripper_dofs])
         self.tree_dofs = np.sort(tree)
         self.tcp_site = m.site(self.robot.tcp_site).id
         self.hole_sites = np.array([m.site(c.name).id for c in self.spec.contacts])
         self.arm_act = np.array([m.actuator(f"{j}_motor").id for j in self.robot.arm_joints])
-        self.finger_act = np.array([m.actuator(f"{j}_servo").id for j in self.robot.finger_joints])
+        self.finger_act = np.array([m.actuator(a).id for a in (
+            self.robot.gripper_actuators or tuple(f"{j}_servo" for j in self.robot.finger_joints))])
+        self._grip_ctrl = self.robot.gripper_ctrl or (self.robot.max_width / 2, 0.0)
         self.osc = OperationalSpaceController(
             m, self.data, self.arm_dofs, self.tree_dofs, self.tcp_site,
             self.robot.torque_limits, self.robot.null_qpos, config.gains,
@@ -126,7 +131,7 @@ class AssemblySim:
             [np.arange(a + 3, a + 6) for a in self.part_dofs] + [self.threads.turn_dofs]
         )
         self.finger_bodies = np.array(
-            [m.body(n).id for n in ("panda_leftfinger", "panda_rightfinger")]
+            [m.body(n).id for n in self.robot.finger_bodies]
         )
         self.part_geoms = [
             set(np.flatnonzero(m.geom_bodyid == b).tolist()) for b in self.part_bodies
@@ -159,7 +164,10 @@ class AssemblySim:
         mujoco.mj_resetData(m, d)
         self.threads.clear(d)
         d.qpos[self.arm_qpos] = self.robot.home_qpos if arm_qpos is None else arm_qpos
-        d.qpos[self.finger_qpos] = self.robot.max_width / 2
+        if self.robot.width_table is None:
+            d.qpos[self.finger_qpos] = self.robot.max_width / 2
+        else:  # a linkage opens at its driver's zero, every coupled joint with it
+            d.qpos[self.gripper_qpos] = 0.0
         for i, T in enumerate(part_poses):
             self._set_part_pose(i, T)
         mujoco.mj_kinematics(m, d)
@@ -225,8 +233,7 @@ class AssemblySim:
         self.grip_closed = bool(grip_closed)
 
     def _apply_gripper(self) -> None:
-        w = 0.0 if self.grip_closed else self.robot.max_width / 2
-        self.data.ctrl[self.finger_act] = w
+        self.data.ctrl[self.finger_act] = self._grip_ctrl[1] if self.grip_closed else self._grip_ctrl[0]
 
     def control_step(self) -> list[tuple[int, int]]:
         """Advance one control period. Returns new thread engagements (disengagements of
@@ -345,7 +352,7 @@ class AssemblySim:
         return np.concatenate([v[3:], v[:3]])
 
     def gripper_width(self) -> float:
-        return float(np.sum(self.data.qpos[self.finger_qpos]))
+        return self.robot.opening(self.data.qpos[self.finger_qpos])
 
     def finger_contacts(self) -> np.ndarray:
         """``(P, 2)`` bool: finger (left, right) touches part ``p``."""

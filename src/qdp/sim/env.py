@@ -152,7 +152,7 @@ class AssemblyEnv(gym.Env):
             labels = np.zeros(m.ngeom, dtype=np.int32)
             for i, b in enumerate(self.sim.part_bodies):
                 labels[m.geom_bodyid == b] = i + 1
-            robot_root = m.body("panda_link0").id
+            robot_root = m.body(self.sim.robot.root_body).id
             labels[m.body_rootid[m.geom_bodyid] == robot_root] = self.furniture.n_parts + 1
             self._rig = CameraRig(m, labels, *self.image_size)
         return self._rig

@@ -357,11 +357,11 @@ def build_scene_xml(
         for c in cameras
     )
     # Wrist camera: on the hand, looking along the approach axis past the fingers.
-    body_xml = robot.body_xml.replace(
-        '<site name="panda_tcp"',
-        f'<camera name="{WRIST_CAMERA}" pos="0.07 0 0.13" quat="0 0.1305262 -0.9914449 0" fovy="70"/>'
-        '<site name="panda_tcp"',
-    )
+    tcp_tag = f'<site name="{robot.tcp_site}"'
+    if tcp_tag not in robot.body_xml:
+        raise ValueError(f"no {tcp_tag}> in the robot's body XML to mount the wrist camera beside")
+    body_xml = robot.body_xml.replace(tcp_tag, robot.wrist_camera_xml.replace(
+        'name="wrist"', f'name="{WRIST_CAMERA}"') + tcp_tag, 1)
     board_asset = ""
     if calibration_board is not None:
         board_asset, board_geom = _board_xml(calibration_board)
@@ -370,7 +370,7 @@ def build_scene_xml(
         f'<motor name="{j}_motor" joint="{j}" ctrllimited="true" ctrlrange="{-lim} {lim}"/>'
         for j, lim in zip(robot.arm_joints, robot.torque_limits)
     )
-    fingers = "\n".join(
+    fingers = robot.gripper_actuators_xml or "\n".join(
         f'<position name="{j}_servo" joint="{j}" kp="{robot.grip_force_gain}" ctrllimited="true" '
         f'ctrlrange="0 {robot.max_width / 2}" forcelimited="true" forcerange="-20 20"/>'
         for j in robot.finger_joints
@@ -412,7 +412,7 @@ def build_scene_xml(
     {"".join(part_bodies)}
   </worldbody>
   <tendon>{"".join(tendons)}</tendon>
-  <equality>{"".join(equalities)}</equality>
+  <equality>{"".join(equalities)}{robot.equality_xml}</equality>
   <actuator>
     {arm_motors}
     {fingers}
