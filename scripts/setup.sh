@@ -45,4 +45,5 @@ fi
 # 5. Derived files made from the installed third-party assets (never committed): the hand geometry
 #    that synthetic clouds draw, exported from the robot description into $QDP_CACHE.
 "$VPY" -m qdp.sim.hand_geometry >/dev/null
+"$VPY" -m qdp.sim.hand_geometry --robot kinova_gen3 >/dev/null
 "$VPY" -c "import qdp.sim, mujoco, torch; print('setup: qdp ready (mujoco', mujoco.__version__, '| torch', torch.__version__ + ')')"

@@ -11,6 +11,7 @@ def pytest_sessionstart(session):
     from qdp.sim.hand_geometry import ensure_hand_file
 
     ensure_hand_file("panda")
+    ensure_hand_file("kinova_gen3")
 
 
 @pytest.fixture

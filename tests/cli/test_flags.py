@@ -353,10 +353,12 @@ def test_an_eval_log_of_the_tri_state_days_resumes_under_what_none_meant(tmp_pat
     folder = tmp_path / "qdp.episodes"
     folder.mkdir()
     (folder / HEADER).write_text(json.dumps({"config": {"hold_until_at_hole": None, "jit": None}}))
-    assert set(legacy_ignore(folder, EvalConfig())) == {"hold_until_at_hole", "jit", "cloud"}
-    assert legacy_ignore(folder, EvalConfig(hold_until_at_hole=False, jit=True)) == ("cloud",)
+    assert set(legacy_ignore(folder, EvalConfig())) == {"hold_until_at_hole", "jit", "cloud", "robot", "cloud_gripper"}
+    assert legacy_ignore(folder, EvalConfig(hold_until_at_hole=False, jit=True)) == ("cloud", "robot", "cloud_gripper")
     (folder / HEADER).write_text(json.dumps({"config": {"hold_until_at_hole": False}}))  # --release-anywhere
-    assert legacy_ignore(folder, EvalConfig()) == ("jit", "cloud")  # compared: False there, True now
+    assert legacy_ignore(folder, EvalConfig()) == ("jit", "cloud", "robot", "cloud_gripper")  # compared: False there, True now
+    # every log before the robot setting ran the Panda: it resumes on the Panda only
+    assert "robot" not in legacy_ignore(folder, EvalConfig(robot="kinova_gen3"))
     # every log before the cloud setting was synthetic: it resumes as synthetic, never as rendered
     assert "cloud" not in legacy_ignore(folder, EvalConfig(cloud="rendered"))
     assert legacy_ignore(tmp_path / "none.episodes", EvalConfig()) == ()

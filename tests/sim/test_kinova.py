@@ -85,7 +85,7 @@ def test_the_gripper_opens_85_mm_and_its_pads_stay_parallel(sim):
         assert sim.gripper_width() == pytest.approx(np.interp(q, a, w), abs=1e-9)
 
 
-def test_the_tool_centre_sits_between_the_pads_at_a_30_mm_grasp(sim):
+def test_the_tool_centre_is_on_the_grippers_axis_50_mm_above_the_fingertips(sim):
     m, d = sim.model, sim.data
     a, w = sim.robot.width_table
     q = float(np.interp(KINOVA_TCP_GRASP_WIDTH, w[::-1], a[::-1]))
@@ -98,11 +98,14 @@ def test_the_tool_centre_sits_between_the_pads_at_a_30_mm_grasp(sim):
     Rt, pt = d.site_xmat[sim.tcp_site].reshape(3, 3), d.site_xpos[sim.tcp_site]
     l = (d.geom_xpos[m.geom("gen3_left_fingerpad_collision").id] - pt) @ Rt
     r = (d.geom_xpos[m.geom("gen3_right_fingerpad_collision").id] - pt) @ Rt
-    np.testing.assert_allclose((l + r) / 2, 0.0, atol=2e-4)  # centred
+    np.testing.assert_allclose(((l + r) / 2)[:2], 0.0, atol=2e-4)  # on the axis, centred between the pads
     assert abs(l[1] - r[1]) == pytest.approx(KINOVA_TCP_GRASP_WIDTH + 0.002, abs=5e-4)  # close along tool y
     assert abs(l[0] - r[0]) < 1e-6 and abs(l[2] - r[2]) < 1e-6
-    # the expert's pad reach below the tool centre is the fingertips' (box half height 18.75 mm)
-    assert sim.robot.pad_below_tcp == pytest.approx(0.01875, abs=1e-3)
+    # the fingertip boxes (37.5 mm tall) end 50 mm below the tool centre, as the Panda's pads
+    tip = m.geom("gen3_left_fingertip_collision").id
+    lowest = ((d.geom_xpos[tip] - pt) @ Rt)[2] + np.abs(Rt.T @ d.geom_xmat[tip].reshape(3, 3))[2] @ m.geom_size[tip]
+    assert lowest == pytest.approx(sim.robot.pad_below_tcp, abs=5e-4)
+    assert sim.robot.pad_below_tcp == get_robot("panda").pad_below_tcp
 
 
 def test_home_points_the_tool_down_at_the_panda_home_and_has_the_same_spaces():
@@ -155,7 +158,7 @@ def test_the_expert_takes_its_robot_numbers_from_the_spec():
     assert for_robot(ExpertConfig(), panda) == ExpertConfig()  # the Panda's are the defaults
     k = for_robot(ExpertConfig(), kinova)
     assert k.screw.q7_limit == float("inf")  # joint 7 turns without limit
-    assert k.pad_below_tcp == kinova.pad_below_tcp < panda.pad_below_tcp
+    assert k.pad_below_tcp == kinova.pad_below_tcp
 
 
 @pytest.mark.slow
@@ -171,3 +174,36 @@ def test_the_expert_assembles_one_leg_on_the_kinova():
                           task_queries(env.furniture, order), seed=seed, order=order, obs=obs)
         assert res.success and not res.sim_unstable, seed
     env.close()
+
+
+def test_every_command_offers_every_registered_robot():
+    from qdp.cli.eval import ROBOT_NAMES
+    from qdp.sim.robots import ROBOTS
+
+    assert ROBOT_NAMES == list(ROBOTS)
+
+
+def test_the_clouds_draw_the_robotiq_fingers_where_the_simulator_has_them(sim):
+    """The exported hand (``python -m qdp.sim.hand_geometry --robot kinova_gen3``) with its
+    linkage table puts each finger where the simulator's kinematics put it, at any opening."""
+    from qdp.perception.hand import gripper_geometry, hand_meshes
+    from qdp.sim.hand_geometry import _mesh_arrays, _pose_coupled
+
+    geo = gripper_geometry("kinova_gen3")
+    raw = hand_meshes("kinova_gen3")
+    m, d = sim.model, sim.data
+    body = m.body(sim.robot.finger_bodies[0]).id
+    geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body and m.geom_group[g] <= 2
+             and int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_MESH)]
+    for q in (0.05, 0.3, 0.55, 0.75):
+        mujoco.mj_resetData(m, d)
+        d.qpos[sim.arm_qpos] = sim.robot.home_qpos
+        d.qpos[sim.finger_qpos[0]] = q
+        _pose_coupled(sim, q)
+        mujoco.mj_kinematics(m, d)
+        Rt, pt = d.site_xmat[sim.tcp_site].reshape(3, 3), d.site_xpos[sim.tcp_site]
+        live = np.concatenate([(_mesh_arrays(m, g)[0] @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g] - pt) @ Rt
+                               for g in geoms])
+        drawn = raw.meshes["left"][0] + geo.finger_offset("left", sim.gripper_width())
+        # the file's left finger also holds the pad's box; compare the mesh part's centroid
+        np.testing.assert_allclose(drawn[:len(live)].mean(0), live.mean(0), atol=3e-4)

@@ -177,7 +177,7 @@ def run_demo(out_dir: str | Path = "outputs/demo", tasks: tuple[str, ...] = ("on
                                                                        pose_refine=pose_refine)))}
     for task in tasks:
         spec = get_furniture(task)
-        low = build_low_level(low_level, spec, checkpoints, seed=seed, pose_refine=pose_refine, cloud=cloud)
+        low = build_low_level(low_level, spec, checkpoints, seed=seed, pose_refine=pose_refine, cloud=cloud, robot=robot)
         env = AssemblyEnv(furniture=task, randomness=randomness, robot=robot, image_size=image_size,
                           max_episode_steps=10**7)
         planner = VlmPlanner(spec, make_client(), config=PlannerConfig(camera=camera), scene=planner_scene(cloud, low))

@@ -305,16 +305,17 @@ def planner_scene(cloud: str, low_level):
 
 
 def low_level_choice(kind: str, checkpoints: str | None = None, seed: int = 0, device: str = "cpu",
-                     pose_refine: str | None = DEFAULT_POSE_REFINE, cloud: str = "synthetic"):
+                     pose_refine: str | None = DEFAULT_POSE_REFINE, cloud: str = "synthetic", robot: str = "panda"):
     """The :class:`~qdp.evaluation.policies.PolicyChoice` of a low level (the refinement only for
-    QDP; ``cloud``: :mod:`qdp.evaluation.deployable`, ``synthetic`` for the expert and QDP-A)."""
+    QDP; ``cloud``: :mod:`qdp.evaluation.deployable`, ``synthetic`` for the expert and QDP-A;
+    ``robot``: the simulated arm, whose gripper the clouds show)."""
     return PolicyChoice(kind, None if kind == "expert" else checkpoints, seed=seed, device=device,
                         pose_refine=pose_refine if kind == "qdp" else None,
-                        cloud=cloud if kind in ("qdp", "bc", "dp3") else "synthetic")
+                        cloud=cloud if kind in ("qdp", "bc", "dp3") else "synthetic", robot=robot)
 
 
 def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int = 0, device: str = "cpu",
-                    pose_refine: str | None = DEFAULT_POSE_REFINE, cloud: str = "synthetic"):
+                    pose_refine: str | None = DEFAULT_POSE_REFINE, cloud: str = "synthetic", robot: str = "panda"):
     """The low-level policy ``kind`` for the hierarchy (one environment), from the one policy
     factory (:func:`qdp.evaluation.policies.policy_factory`).
 
@@ -325,7 +326,7 @@ def build_low_level(kind: str, spec, checkpoints: str | None = None, seed: int =
             ``qdp train`` run folder or a shipped ``checkpoints/...`` folder); for BC and DP3 one
             with ``bc/`` or ``dp3/``.
     """
-    return build_policy(low_level_choice(kind, checkpoints, seed, device, pose_refine, cloud), spec)
+    return build_policy(low_level_choice(kind, checkpoints, seed, device, pose_refine, cloud, robot), spec)
 
 
 __all__ = ["AgentConfig", "EpisodeObserver", "HierarchicalAgent", "HierarchyEpisode", "OUTCOMES", "QueryRecord",

@@ -26,7 +26,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                      hold_until_at_hole=args.hold_until_at_hole,
                      pose_refine=None if args.pose_refine == "none" else args.pose_refine,
                      jit=args.jit, row=None if args.row == "none" else args.row, cloud=args.cloud,
-                     termination=args.termination, done_progress=args.done_progress, ray=args.ray)
+                     termination=args.termination, done_progress=args.done_progress, ray=args.ray,
+                     robot=args.robot, cloud_gripper=args.cloud_gripper)
     out = args.out or f"results/eval/{cfg.name}_{cfg.furniture}_{cfg.randomness}.json"
     res = evaluate(cfg, out, progress=not args.quiet)
     if args.videos:
@@ -54,6 +55,17 @@ def _cmd_eval_hierarchy(args: argparse.Namespace) -> int:
                       "outcomes": res["outcomes"],
                       "per_skill": {s: v["success_rate"] for s, v in res["per_skill"].items()}, "out": out}, indent=1))
     return 0
+
+
+ROBOT_NAMES = ["panda", "kinova_gen3"]
+"""The robots of :data:`qdp.sim.robots.ROBOTS` (tests/cli keeps the two lists equal)."""
+
+
+def add_robot_argument(parser) -> None:
+    """``--robot panda|kinova_gen3``, the same in every command that simulates an arm."""
+    parser.add_argument("--robot", default="panda", choices=ROBOT_NAMES,
+                        help="the simulated arm: panda (Franka Panda, the training arm) or kinova_gen3 (Kinova Gen3 "
+                             "with a Robotiq 2F-85, the paper's real robot)")
 
 
 def add_cloud_argument(parser, default: str) -> None:
@@ -144,6 +156,10 @@ def register(sub) -> None:
                    help="BC and DP3, learned termination: the predicted progress (0-1] that ends a skill (default 0.97)")
     e.add_argument("--jit", action="store_true",
                    help="QDP: sample with the decoders' U-Nets traced and frozen by TorchScript (faster on a CPU)")
+    add_robot_argument(e)
+    e.add_argument("--cloud-gripper", default=None, choices=ROBOT_NAMES,
+                   help="whose gripper the synthetic clouds draw and the refinement removes (default: --robot's "
+                        "own); --robot kinova_gen3 --cloud-gripper panda keeps the clouds a Panda-trained policy saw")
     hold = e.add_mutually_exclusive_group()
     hold.add_argument("--hold-until-at-hole", dest="hold_until_at_hole", action="store_true", default=True,
                       help="QDP: the insert decoder keeps the leg until the leg is estimated at the hole (default)")

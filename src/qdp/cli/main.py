@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qdp", description="Query-Centric Diffusion Policy for furniture assembly")
     sub = p.add_subparsers(dest="command", required=True)
 
-    from qdp.cli.eval import add_cloud_argument
+    from qdp.cli.eval import add_cloud_argument, add_robot_argument
     from qdp.cli.plan import add_vlm_backend
 
     d = sub.add_parser("demo", help="the main job: the hierarchy (planner + QDP) assembles one_leg, then "
@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--episodes", type=int, default=1, help="episodes per task (seeds --seed, --seed+1, ...)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--randomness", default="med", choices=["low", "med", "high"])
-    d.add_argument("--robot", default="panda", help="robot registry name (panda)")
+    add_robot_argument(d)
     d.add_argument("--low-level", default="qdp", choices=["qdp", "qdp-a", "bc", "dp3", "expert"],
                    help="qdp: encoder + decoders; qdp-a: decoders on true states; expert: the scripted FSM")
     d.add_argument("--checkpoints", default="checkpoints/qdp_cpu_square_table",
@@ -217,13 +217,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _ensure_derived_assets() -> None:
-    """Export the hand geometry perception reads when this machine's cache lacks it (once, ~1 s)."""
+    """Export the hand geometry perception reads when this machine's cache lacks it (once, ~1 s
+    per robot)."""
     from qdp.common.cache import hand_file
 
-    if not hand_file("panda").is_file():
-        from qdp.sim.hand_geometry import ensure_hand_file
+    for robot in ("panda", "kinova_gen3"):
+        if not hand_file(robot).is_file():
+            from qdp.sim.hand_geometry import ensure_hand_file
 
-        ensure_hand_file("panda")
+            ensure_hand_file(robot)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -135,10 +135,13 @@ def rig_pipeline(n_points: int, table: bool) -> PipelineConfig:
     return simulation_pipeline(n_points, remove_plane=not table)
 
 
-def cloud_source(cloud: str, spec, n_points: int, table: bool, shape_variant: str | None = None, seed: int = 0):
-    """The policy's :class:`~qdp.perception.types.CloudSource` for a cloud setting."""
+def cloud_source(cloud: str, spec, n_points: int, table: bool, shape_variant: str | None = None, seed: int = 0,
+                 robot: str = "panda"):
+    """The policy's :class:`~qdp.perception.types.CloudSource` for a cloud setting (``robot``: whose
+    gripper a synthetic cloud draws)."""
     if check_cloud(cloud) == "synthetic":
-        return SyntheticCloud(spec, n_points=n_points, table=table, shape_variant=shape_variant, seed=seed)
+        return SyntheticCloud(spec, n_points=n_points, table=table, shape_variant=shape_variant, seed=seed,
+                              robot=robot)
     return RigCloud(rig_pipeline(n_points, table), n_points)
 
 

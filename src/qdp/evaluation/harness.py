@@ -47,6 +47,7 @@ from qdp.models.diffusion import SPACINGS
 from qdp.policies.chunk_policy import TERMINATIONS
 from qdp.policies.qdp.refine import POSE_REFINE
 from qdp.sim.env import AssemblyEnv
+from qdp.sim.robots import ROBOTS
 from qdp.sim.randomness import LEVELS
 
 SCHEMA, SCHEMA_VERSION = "qdp-eval", 1
@@ -109,6 +110,13 @@ class EvalConfig:
     """The paper's Table 1 row this result fills (a key of :data:`qdp.evaluation.reports.ROWS`:
     ``qdp``, ``qdp_wo_query``, ...; ``qdp report table`` finds rows by it). Default: from the
     default name (:data:`DEFAULT_ROWS`), else none (a row of its own, after the paper's)."""
+    robot: str = "panda"
+    """The simulated arm (a :data:`qdp.sim.robots.ROBOTS` name): ``kinova_gen3`` runs a policy
+    trained on the Panda across arms, the paper's zero-shot transfer measured in simulation."""
+    cloud_gripper: str | None = None
+    """Whose gripper the synthetic clouds draw and the refinement removes (None: ``robot``'s own);
+    ``panda`` with ``robot=kinova_gen3`` keeps the clouds the policy was trained on ("nothing
+    changed")."""
     extra: dict = field(default_factory=dict)
     ray: str | None = None
     """Run the roll-outs on a Ray cluster at this address (``auto``, ``HOST:PORT``, ``local:N``:
@@ -145,6 +153,8 @@ class EvalConfig:
                 c.require("pose_refine", not self.pose_refine or self.policy == "qdp",
                           f"refines the encoder's estimates: only for policy qdp, not {self.policy}")
             c.one_of("cloud", CLOUDS)
+            c.one_of("robot", tuple(ROBOTS))
+            c.one_of("cloud_gripper", tuple(ROBOTS), optional=True)
             c.one_of("termination", TERMINATIONS, optional=True)
             c.number("done_progress", 0.0, 1.0, lo_open=True, optional=True)
             if c.ok("policy", "done_progress"):
@@ -181,7 +191,7 @@ class EvalConfig:
                             action_steps=self.action_steps, inference_steps=self.inference_steps,
                             timestep_spacing=self.timestep_spacing, hold_until_at_hole=self.hold_until_at_hole,
                             jit=self.jit, seed=self.seed, cloud=self.cloud, termination=self.termination,
-                            done_progress=self.done_progress)
+                            done_progress=self.done_progress, robot=self.robot, cloud_gripper=self.cloud_gripper)
 
 
 # ------------------------------------------------------------------ policies
@@ -266,7 +276,7 @@ def _roll(cfg_d: dict, seeds: list[tuple[int, int]], emit) -> int:
     def record(res):
         emit({**res.as_dict(), "repetition": rep_of[res.seed]})
 
-    run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),
+    run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants, robot=cfg.robot),
                  make_policy_factory(cfg, spec, variants and "twisted"), [sd for _, sd in seeds],
                  n_envs=cfg.envs, progress=False, on_episode=record, setup=_episode_setup(cfg),
                  before_step=_kicker(cfg, spec.base), make_observer=observer_factory(cfg.cloud))
@@ -351,7 +361,7 @@ def record_videos(cfg: EvalConfig, n: int, out_dir: str | Path, camera: str = "f
                 vw.add(caption(img, f"{cfg.label}  seed {sd}  {Skill(query.skill).name.lower()}({part}, {hole})  t={step}"))
 
             res = run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness,
-                                                   shape_variants=variants, image_size=size),
+                                                   shape_variants=variants, image_size=size, robot=cfg.robot),
                                make_policy_factory(cfg, spec, variants and "twisted"), [seed], n_envs=1,
                                progress=False, setup=_episode_setup(cfg), before_step=frame,
                                make_observer=observer_factory(cfg.cloud))
@@ -379,7 +389,7 @@ def run_rollouts(cfg: EvalConfig, on_step=None, progress: bool = False) -> list[
     the episodes as dicts; nothing is written. For diagnostics that need the privileged state of
     the steps (``benchmarks/inhand_offset.py``, ``benchmarks/grasp_failures.py``)."""
     furniture, spec, variants = _scene(cfg)
-    results = run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants),
+    results = run_lockstep(lambda: AssemblyEnv(furniture=furniture, randomness=cfg.randomness, shape_variants=variants, robot=cfg.robot),
                            make_policy_factory(cfg, spec, variants and "twisted"), [s for _, s in cfg.seeds()],
                            n_envs=cfg.envs, progress=progress, on_step=on_step, setup=_episode_setup(cfg),
                            before_step=_kicker(cfg, spec.base), make_observer=observer_factory(cfg.cloud))
@@ -394,7 +404,8 @@ the row's size: an episode is named by its repetition and seed (``seed + 1000 s 
 in every size, so a 2 x 50 log grows into a 5 x 50 one across sessions (the results count only
 the episodes the configuration asks for)."""
 
-LOG_LEGACY = {"hold_until_at_hole": True, "jit": False, "cloud": "synthetic"}
+LOG_LEGACY = {"hold_until_at_hole": True, "jit": False, "cloud": "synthetic", "robot": "panda",
+              "cloud_gripper": None}
 """Fields that were tri-state (None: the runtime's default) before they became plain bools, or
 that older logs lack (``cloud``: every log before the setting was synthetic), with the value None
 or absence stood for: such a log was run with that value, so it resumes under it and only under it."""

@@ -49,6 +49,9 @@ class PolicyChoice:
         termination: BC and DP3: ``learned`` (their progress head; None means it) or ``privileged``
             (the simulator's success predicate; refused on the rendered cloud).
         done_progress: BC and DP3, learned termination: the progress that ends a skill (None: 0.97).
+        robot: the simulated arm (the expert's pad reach and wrist range come from it).
+        cloud_gripper: whose gripper the synthetic clouds draw and the refinement removes (None:
+            ``robot``'s own).
     """
 
     kind: str
@@ -67,6 +70,13 @@ class PolicyChoice:
     cloud: str = "synthetic"
     termination: str | None = None
     done_progress: float | None = None
+    robot: str = "panda"
+    cloud_gripper: str | None = None
+
+    @property
+    def gripper(self) -> str:
+        """The robot whose hand the clouds show."""
+        return self.cloud_gripper or self.robot
 
     def __post_init__(self):
         check_cloud(self.cloud)
@@ -147,7 +157,7 @@ def policy_factory(choice: PolicyChoice, spec, shape_variant: str | None = None)
     environments (QDP, BC and DP3 batch them; the expert is one instance per call).
     ``shape_variant``: the cloud shows that variant of the legs (the shape breakdown)."""
     if choice.kind == "expert":
-        return lambda n: ExpertPolicy(spec, seed=choice.seed)
+        return lambda n: ExpertPolicy(spec, seed=choice.seed, robot=choice.robot)
 
     dirs = model_folders(choice)
     dev = choice.device
@@ -157,7 +167,7 @@ def policy_factory(choice: PolicyChoice, spec, shape_variant: str | None = None)
         cfg = next(iter(loaded.values())).cfg
 
         def make_chunk(n):
-            cs = cloud_source(choice.cloud, spec, cfg.n_points, cfg.table, shape_variant, choice.seed)
+            cs = cloud_source(choice.cloud, spec, cfg.n_points, cfg.table, shape_variant, choice.seed, choice.gripper)
             return ChunkPolicy(spec, models, cs, seed=choice.seed, n_envs=n, device=dev,
                                termination=choice.termination or "learned",
                                **({} if choice.done_progress is None else {"done_progress": choice.done_progress}))
@@ -173,8 +183,10 @@ def policy_factory(choice: PolicyChoice, spec, shape_variant: str | None = None)
     def make_qdp(n):
         cs = None
         if enc is not None:
-            cs = cloud_source(choice.cloud, spec, enc.cfg.n_points, enc.cfg.table, shape_variant, choice.seed)
+            cs = cloud_source(choice.cloud, spec, enc.cfg.n_points, enc.cfg.table, shape_variant, choice.seed,
+                              choice.gripper)
         return QdpPolicy(spec, decs, enc, cloud_source=cs, terminal=terminal, seed=choice.seed, n_envs=n, device=dev,
+                         robot=choice.gripper,
                          action_steps=choice.action_steps, inference_steps=choice.inference_steps,
                          timestep_spacing=choice.timestep_spacing, refine=refine, jit=bool(choice.jit))
 

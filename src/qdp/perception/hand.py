@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+import torch
 
 from qdp.perception.meshes import CANONICAL_POINTS, cached_arrays, sample_surface
 
@@ -31,13 +32,18 @@ class HandMeshes:
     Attributes: ``meshes`` ``{component: (vertices (V, 3) float64 m, faces (F, 3) int64)}`` for
     ``hand``, ``left``, ``right``; ``left_axis``, ``right_axis`` ``(3,)`` float64 opening
     directions (a finger at opening ``w`` sits ``w / 2`` along its axis); ``digest``: ten hex
-    digits of the file's content.
+    digits of the file's content; ``finger_offsets`` ``(K, 2, 3)`` float64 m or None: a linkage
+    gripper's finger translations (left, right) from closed at openings ``k * opening_step`` m,
+    which replace the straight axes (the fingertips of a parallelogram linkage also rise as it
+    opens).
     """
 
     meshes: dict[str, tuple[np.ndarray, np.ndarray]]
     left_axis: np.ndarray
     right_axis: np.ndarray
     digest: str
+    finger_offsets: np.ndarray | None = None
+    opening_step: float = 0.0
 
     @classmethod
     def from_arrays(cls, z) -> "HandMeshes":
@@ -53,7 +59,9 @@ class HandMeshes:
         return cls(meshes={c: (np.asarray(z[f"{c}_vertices"], np.float64), np.asarray(z[f"{c}_faces"], np.int64))
                            for c in COMPONENTS},
                    left_axis=np.asarray(z["left_axis"], np.float64), right_axis=np.asarray(z["right_axis"], np.float64),
-                   digest=h.hexdigest()[:10])
+                   digest=h.hexdigest()[:10],
+                   finger_offsets=np.asarray(z["finger_offsets"], np.float64) if "finger_offsets" in z else None,
+                   opening_step=float(z["opening_step"]) if "opening_step" in z else 0.0)
 
 
 @lru_cache(maxsize=4)
@@ -84,6 +92,33 @@ class GripperGeometry:
     left_axis: np.ndarray
     right_axis: np.ndarray
     areas: np.ndarray
+    finger_offsets: np.ndarray | None = None
+    opening_step: float = 0.0
+
+    def finger_offset(self, kind: str, width: float) -> np.ndarray:
+        """``(3,)`` float32: where finger ``kind`` (``left``/``right``) sits at opening ``width`` m,
+        relative to its closed points (``(width / 2) * axis``, or the linkage's table)."""
+        s = 0 if kind == "left" else 1
+        if self.finger_offsets is None:
+            return (0.5 * width * (self.left_axis if s == 0 else self.right_axis)).astype(np.float32)
+        T = self.finger_offsets[:, s]
+        x = float(np.clip(width / self.opening_step, 0.0, len(T) - 1))
+        i = min(int(x), len(T) - 2)
+        f = x - i
+        return (T[i] * (1.0 - f) + T[i + 1] * f).astype(np.float32)
+
+    def finger_offsets_torch(self, kind: str, width, device=None):
+        """``(B, 3)`` float32 torch: :meth:`finger_offset` for a ``(B,)`` tensor of openings."""
+        w = width.float()
+        s = 0 if kind == "left" else 1
+        if self.finger_offsets is None:
+            axis = torch.as_tensor(self.left_axis if s == 0 else self.right_axis, dtype=torch.float32, device=w.device)
+            return 0.5 * w[:, None] * axis
+        T = torch.as_tensor(self.finger_offsets[:, s], dtype=torch.float32, device=w.device)
+        x = (w / self.opening_step).clamp(0.0, T.shape[0] - 1)
+        i = x.floor().long().clamp(max=T.shape[0] - 2)
+        f = (x - i)[:, None]
+        return T[i] * (1.0 - f) + T[i + 1] * f
 
 
 @lru_cache(maxsize=4)
@@ -108,4 +143,5 @@ def gripper_geometry(robot: str = "panda", n: int = CANONICAL_POINTS, seed: int 
         left_axis=geo.left_axis / np.linalg.norm(geo.left_axis),
         right_axis=geo.right_axis / np.linalg.norm(geo.right_axis),
         areas=np.array([float(g["hand_area"]), float(g["left_area"]), float(g["right_area"])]),
+        finger_offsets=geo.finger_offsets, opening_step=geo.opening_step,
     )

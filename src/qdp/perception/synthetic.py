@@ -268,8 +268,12 @@ class SyntheticCloud:
                 i = int(kind[4:])
                 out[s:s + c] = win @ R[i].T.astype(np.float32) + poses[i, :3].astype(np.float32)
             else:
-                local = win if kind == "hand" else \
-                    win + (0.5 * w * (self._geo.left_axis if kind == "left" else self._geo.right_axis)).astype(np.float32)
+                if kind == "hand":
+                    local = win
+                elif self._geo.finger_offsets is None:
+                    local = win + (0.5 * w * (self._geo.left_axis if kind == "left" else self._geo.right_axis)).astype(np.float32)
+                else:  # a linkage gripper's fingers: their tabulated translation
+                    local = win + self._geo.finger_offset(kind, w)
                 out[s:s + c] = local @ Re.T.astype(np.float32) + ep.astype(np.float32)
             s += c
         if shuffle:
@@ -353,9 +357,11 @@ class SyntheticCloud:
                 i = int(kind[4:])
                 chunks.append(torch.einsum("bij,bnj->bni", R[:, i], win) + poses[:, i, None, :3])
             else:
-                if kind != "hand":
+                if kind != "hand" and self._geo.finger_offsets is None:
                     axis = self._axis_t[kind].to(dev)
                     win = win + 0.5 * w.view(B, 1, 1) * axis
+                elif kind != "hand":  # a linkage gripper's fingers: their tabulated translation
+                    win = win + self._geo.finger_offsets_torch(kind, w)[:, None]
                 chunks.append(torch.einsum("bij,bnj->bni", Re, win) + ep[:, None])
         pts = torch.cat(chunks, dim=1)
         lab = torch.as_tensor(labels.astype(np.int64), device=dev).expand(B, n)

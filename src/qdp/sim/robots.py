@@ -216,16 +216,22 @@ KINOVA_GEN3_PUBLISHED: tuple[tuple[str, object, str], ...] = (
 """Kinova's and Robotiq's published figures for the parts of the description qdp checks
 (``tests/sim/test_kinova.py`` compares the compiled model with each)."""
 
-KINOVA_HOME = np.array([-0.26486, 0.35458, 0.30422, 1.45611, -0.10685, 1.34717, -1.52553])
+KINOVA_HOME = np.array([-0.26254, 0.37511, 0.299, 1.52963, -0.1138, 1.25399, -1.51843])
 """Tool pointing down at (0.45, 0, 0.30) m, fingers along the world y axis, elbow up: solved by
-damped least squares with a null-space pull to the planar posture (0, 0.35, 0, 1.45, 0, 1.35, .)."""
+damped least squares with a null-space pull to the planar posture (0, 0.35, 0, 1.45, 0, 1.35, -pi/2)."""
 KINOVA_JOINT_RANGES = (None, 2.24, None, 2.57, None, 2.09, None)
 KINOVA_TORQUE_LIMITS = np.array([32.0, 32.0, 32.0, 32.0, 9.0, 9.0, 9.0])
 ROBOTIQ_MASS = 0.925           # kg, the whole 2F-85
 ROBOTIQ_DRIVER_RANGE = 0.8     # rad, the driver knuckle's travel (open 0 .. closed)
 ROBOTIQ_DRIVER_TORQUE = 2.2    # N m at the driver: ~20 N per pad at a 30 mm opening (the Panda's 20 N)
 ROBOTIQ_DRIVER_DAMPING = 1.5   # N m s/rad: full stroke in ~0.5 s, the 2F-85's 150 mm/s at most
-KINOVA_TCP_GRASP_WIDTH = 0.030  # m: the TCP sits at the pads' centre when they hold a 30 mm leg
+KINOVA_TCP_GRASP_WIDTH = 0.030  # m: the opening (a held leg's) at which the TCP is placed
+KINOVA_PAD_BELOW_TCP = 0.050
+"""m: the fingertips' lowest point below the TCP at that opening -- the Panda's (its spec's
+``pad_below_tcp``), so that a tool pose means the same placement of the fingertips on both arms.
+(A TCP at the pads' centre, 18.75 mm above that point, is the other natural choice; with it a
+Panda-trained policy's targets hold the Kinova's pads 31 mm higher than the Panda's, and its
+stabilize presses on nothing: 0 of 2 episodes in a first try.)"""
 PAD_HALF_THICKNESS = 0.001      # m, the packaged fingerpad box's half thickness (its contact face)
 
 # The linkage of the 2F-85 (one driver per side, a parallelogram of outer and inner knuckle): the
@@ -263,7 +269,7 @@ def _robotiq_tree() -> tuple[ET.Element, list[str]]:
 
 def _robotiq_geometry(body_xml: str, mesh_xml: str) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Driver angles, openings, the pads' centre height in the adapter frame at a 30 mm opening,
-    and the fingertips' lowest point there, from the gripper alone compiled and posed along its
+    and the fingertips' lowest point below it, from the gripper alone compiled and posed along its
     driver's travel (kinematics only)."""
     eq = "".join(f'<joint joint1="{j}" joint2="finger_joint" polycoef="0 {c:g} 0 0 0"/>' for j, c in _ROBOTIQ_COUPLING)
     xml = (f'<mujoco><compiler angle="radian" autolimits="true"/><asset>{mesh_xml}</asset>'
@@ -312,9 +318,10 @@ def _kinova_gen3() -> RobotSpec:
       published 0.925 kg;
     - collision filtering by qdp's bit masks; the finger pads and fingertips get the Panda pads'
       friction and contact softness;
-    - a tool-centre site between the pads where they hold a 30 mm leg (z along the approach, y
-      along the closing direction, as the Panda's), and the wrist camera at the Panda's pose
-      relative to the tool.
+    - a tool-centre site on the gripper's axis (z along the approach, y along the closing
+      direction, as the Panda's), its fingertips' lowest point 50 mm below it when they hold a
+      30 mm leg, as the Panda's (:data:`KINOVA_PAD_BELOW_TCP`), and the wrist camera at the Panda's
+      pose relative to the tool.
 
     The base stands at the world origin, where the Panda's does: ``benchmarks/kinova_base.py``
     checks the whole FurnitureBench workspace for reach, joint-limit margin and manipulability
@@ -337,7 +344,9 @@ def _kinova_gen3() -> RobotSpec:
     for el in g_tmp.iter():
         if "mesh" in el.attrib:
             el.attrib["mesh"] = _gen3_prefixed(el.attrib["mesh"])
-    angles, widths, z_tcp, pad_below = _robotiq_geometry(ET.tostring(g_tmp, encoding="unicode"), "".join(grip_meshes))
+    angles, widths, z_pads, tips_below_pads = _robotiq_geometry(ET.tostring(g_tmp, encoding="unicode"),
+                                                                "".join(grip_meshes))
+    z_tcp = z_pads + tips_below_pads - KINOVA_PAD_BELOW_TCP
 
     hand = base.find(".//body[@name='right_hand']")
     assert hand is not None
@@ -465,7 +474,7 @@ def _kinova_gen3() -> RobotSpec:
         equality_xml=eq,
         width_table=(tuple(float(a) for a in angles), tuple(float(w) for w in widths)),
         wrist_camera_xml=(f'<camera name="wrist" pos="{_fmt3(cam_pos)}" quat="{_fmt3(cam_quat)}" fovy="70"/>'),
-        pad_below_tcp=pad_below,
+        pad_below_tcp=KINOVA_PAD_BELOW_TCP,
         wrist_limit=None,
         published=KINOVA_GEN3_PUBLISHED,
     )

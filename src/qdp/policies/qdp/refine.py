@@ -269,6 +269,7 @@ class GeometricRefiner:
         self.radius = [float(np.linalg.norm(canonical_part_points(spec.name, p.name)[0], axis=1).max())
                        for p in spec.parts]
         self.hand, self.left, self.right, self.left_axis, self.right_axis = gripper_grids(robot, cfg.voxel, cfg.margin)
+        self.geometry = gripper_geometry(robot)
         self.contact_base = [spec.part_id(c.part) for c in spec.contacts]
         self.contact_local = torch.tensor(np.stack([spec.contact_mouth(j) for j in range(spec.n_contacts)]), dtype=torch.float32)
         self._low_points = [torch.tensor(canonical_part_points(spec.name, p.name)[0][::16], dtype=torch.float32)
@@ -284,8 +285,14 @@ class GeometricRefiner:
         keep = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
         r2 = self.cfg.self_filter ** 2
         w = width.float().clamp_min(0)[:, None, None]
-        for grid, shift in ((self.hand, None), (self.left, self.left_axis), (self.right, self.right_axis)):
-            x = local if shift is None else local - 0.5 * w * torch.as_tensor(shift, dtype=torch.float32, device=points.device)
+        for kind, grid, shift in (("hand", self.hand, None), ("left", self.left, self.left_axis),
+                                  ("right", self.right, self.right_axis)):
+            if shift is None:
+                x = local
+            elif self.geometry.finger_offsets is None:
+                x = local - 0.5 * w * torch.as_tensor(shift, dtype=torch.float32, device=points.device)
+            else:  # a linkage gripper's fingers: their tabulated translation
+                x = local - self.geometry.finger_offsets_torch(kind, w[:, 0, 0])[:, None]
             near, _, ok = grid.lookup(x)
             keep &= ~(ok & ((x - near).square().sum(-1) <= r2))
         return keep

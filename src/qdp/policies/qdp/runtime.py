@@ -118,12 +118,14 @@ class QdpPolicy:
         inference_steps: DDIM steps (default: each decoder's); timestep_spacing: where they lie
             (default: each decoder's; ``trailing`` for few steps). action_steps: actions executed per
             chunk before re-planning (default: each decoder's ``n_action_steps``, 8).
+        robot: whose gripper the default synthetic cloud draws and the refinement removes from
+            the cloud (a registry name of :mod:`qdp.sim.robots`).
     """
 
     def __init__(self, furniture: FurnitureSpec | str, decoders: dict, encoder: QueryCentricEncoder | None = None,
                  cloud_source=None, terminal: TerminalConfig = TerminalConfig(), seed: int = 0, n_envs: int = 1,
                  device: str = "cpu", inference_steps: int | None = None, action_steps: int | None = None,
-                 timestep_spacing: str | None = None, refine=None, jit: bool = False):
+                 timestep_spacing: str | None = None, refine=None, jit: bool = False, robot: str = "panda"):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
         self.decoders = {Skill.parse(k): v.eval().to(device) for k, v in decoders.items()}
         if jit:
@@ -146,7 +148,7 @@ class QdpPolicy:
                                  f"{self.spec.name} has {self.spec.n_parts} / {self.spec.n_contacts}")
             if cloud_source is None:
                 cloud_source = SyntheticCloud(self.spec, n_points=self.encoder.cfg.n_points, table=self.encoder.cfg.table,
-                                              seed=seed)
+                                              seed=seed, robot=robot)
         self.cloud_source = cloud_source
         self.refiner = None
         if refine is not None:
@@ -155,7 +157,7 @@ class QdpPolicy:
 
             if not isinstance(refine, RefineConfig):
                 raise TypeError(f"refine must be a RefineConfig or None, got {type(refine).__name__}")
-            self.refiner = GeometricRefiner(self.spec, self.rotation, refine)
+            self.refiner = GeometricRefiner(self.spec, self.rotation, refine, robot=robot)
         self.terminal = terminal
         self.device = torch.device(device)
         if inference_steps is not None:
