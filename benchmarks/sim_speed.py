@@ -13,6 +13,7 @@ table, ``no_legs_engaged``), alternating, and the ratios of their env-step and b
 times are reported (issue 17: within 1.3x).
 
     python benchmarks/sim_speed.py --out results/sim_speed.json
+    python benchmarks/sim_speed.py --robot kinova_gen3 --out results/kinova/sim_speed.json
 
 Threads are pinned to one (numpy, Mesa's llvmpipe) so the figures are per core.
 """
@@ -98,10 +99,10 @@ def free_arm_rows(env: AssemblyEnv, options: dict, steps: int, seed: int):
     return rows
 
 
-def threads_phase(repeats: int, steps: int = 40) -> dict:
+def threads_phase(repeats: int, steps: int = 40, robot: str = "panda") -> dict:
     """Wall-clock and CPU (``time.thread_time``) medians; on a shared machine the CPU times
     are the steadier, and the ratios use them."""
-    env = AssemblyEnv(furniture="square_table", randomness="low")
+    env = AssemblyEnv(furniture="square_table", randomness="low", robot=robot)
     spec = env.furniture
     four = {"tabletop_in_corner": True,
             "assembled": {leg: c.name for leg, c in zip(spec.attachable, spec.contacts)}}
@@ -138,9 +139,10 @@ def main() -> None:
     ap.add_argument("--out", default="results/sim_speed.json")
     ap.add_argument("--no-cameras", action="store_true", help="skip the camera episode")
     ap.add_argument("--thread-repeats", type=int, default=6, help="alternations of the threads phase")
+    ap.add_argument("--robot", default="panda", help="robot registry name (panda, kinova_gen3)")
     args = ap.parse_args()
 
-    env = AssemblyEnv(furniture="one_leg", randomness="low")
+    env = AssemblyEnv(furniture="one_leg", randomness="low", robot=args.robot)
     per_phase: dict[str, dict[str, list[float]]] = {}
     successes = []
     for ep in range(args.episodes):
@@ -156,12 +158,13 @@ def main() -> None:
 
     cam_by_phase: dict[str, list[float]] = {}
     if not args.no_cameras:
-        cam_env = AssemblyEnv(furniture="one_leg", randomness="low", cameras=("front", "wrist"), image_size=(240, 320))
+        cam_env = AssemblyEnv(furniture="one_leg", randomness="low", cameras=("front", "wrist"), image_size=(240, 320),
+                              robot=args.robot)
         cam_rows, _ = run_episode(cam_env, seed=0, record_states=False)
         cam_env.close()
         for phase, dt, _, _ in cam_rows:
             cam_by_phase.setdefault(phase, []).append(dt)
-    threads = threads_phase(args.thread_repeats)
+    threads = threads_phase(args.thread_repeats, robot=args.robot)
 
     substeps = env.sim.config.substeps
     result = {
@@ -170,6 +173,7 @@ def main() -> None:
         "qdp_version": qdp.__version__,
         "sim_version": getattr(qdp, "SIM_VERSION", None),
         "mujoco_version": mujoco.__version__,
+        "robot": args.robot,
         "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "threads_used": 1},
         "task": "one_leg, hard-coded grasp-insert-screw motion, low randomness",
         "episodes": args.episodes,

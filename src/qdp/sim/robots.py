@@ -216,9 +216,15 @@ KINOVA_GEN3_PUBLISHED: tuple[tuple[str, object, str], ...] = (
 """Kinova's and Robotiq's published figures for the parts of the description qdp checks
 (``tests/sim/test_kinova.py`` compares the compiled model with each)."""
 
-KINOVA_HOME = np.array([-0.26254, 0.37511, 0.299, 1.52963, -0.1138, 1.25399, -1.51843])
+KINOVA_HOME = np.array([-0.29247, 0.25897, 0.29602, 1.69049, -0.08009, 1.20401, -1.5478])
 """Tool pointing down at (0.45, 0, 0.30) m, fingers along the world y axis, elbow up: solved by
 damped least squares with a null-space pull to the planar posture (0, 0.35, 0, 1.45, 0, 1.35, -pi/2)."""
+KINOVA_BASE_X = 0.05
+"""m: the base stands 5 cm in front of the Panda's (the origin). ``benchmarks/kinova_base.py``
+(``results/kinova/base_placement.json``): from x = -0.05 to 0.15 m, only 0.0 to 0.10 reach the
+whole workspace with the tool down at four yaws; at 0.0 the far corners (x 0.67, y +-0.21, at the
+safe height) nearly straighten the elbow (manipulability 0.0004), at 0.05 the least is 0.024 with
+a joint-limit margin of 0.27 rad, at 0.10 0.014 and 0.12 rad."""
 KINOVA_JOINT_RANGES = (None, 2.24, None, 2.57, None, 2.09, None)
 KINOVA_TORQUE_LIMITS = np.array([32.0, 32.0, 32.0, 32.0, 9.0, 9.0, 9.0])
 ROBOTIQ_MASS = 0.925           # kg, the whole 2F-85
@@ -323,9 +329,9 @@ def _kinova_gen3() -> RobotSpec:
       30 mm leg, as the Panda's (:data:`KINOVA_PAD_BELOW_TCP`), and the wrist camera at the Panda's
       pose relative to the tool.
 
-    The base stands at the world origin, where the Panda's does: ``benchmarks/kinova_base.py``
-    checks the whole FurnitureBench workspace for reach, joint-limit margin and manipulability
-    through the screw's wrist turns from there.
+    The base stands 5 cm in front of the Panda's (:data:`KINOVA_BASE_X`), chosen with
+    ``benchmarks/kinova_base.py`` for reach, joint-limit margin and manipulability over the whole
+    FurnitureBench workspace through the screw's wrist turns.
     """
     d = kinova_gen3_description_dir()
     arm = ET.parse(d / "robot.xml").getroot()
@@ -417,6 +423,7 @@ def _kinova_gen3() -> RobotSpec:
     adapter.append(ET.Element("site", {"name": "gen3_tcp", "pos": f"0 0 {z_tcp:.6g}",
                                        "group": "4", "size": "0.005"}))  # the adapter's axes: y the closing direction, z the approach
     base.attrib["childclass"] = "gen3"
+    base.attrib["pos"] = f"{KINOVA_BASE_X} 0 0"
     body_xml = ET.tostring(base, encoding="unicode")
 
     eq = "".join(
