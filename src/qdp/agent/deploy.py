@@ -368,9 +368,12 @@ def planner_for(spec, low_level, client, segmenter=None, camera: str = "front"):
                       scene=planner_scene("rendered", low_level))
 
 
-def low_level_for(spec, checkpoints: str, pose_refine: str | None = "icp-rig", device: str = "cpu", seed: int = 0):
-    """QDP on rig observations (``cloud="rendered"``: the rig pipeline's cloud)."""
-    return build_low_level("qdp", spec, checkpoints, seed=seed, device=device, pose_refine=pose_refine, cloud="rendered")
+def low_level_for(spec, checkpoints: str, pose_refine: str | None = "icp-rig", device: str = "cpu", seed: int = 0,
+                  robot: str = "panda"):
+    """QDP on rig observations (``cloud="rendered"``: the rig pipeline's cloud; ``robot``: whose
+    hand the refinement removes from it -- the arm's own: ``kinova_gen3`` on the Kinova)."""
+    return build_low_level("qdp", spec, checkpoints, seed=seed, device=device, pose_refine=pose_refine, cloud="rendered",
+                           robot=robot)
 
 
 def sim_judge(arm: SimArm, spec) -> Callable:

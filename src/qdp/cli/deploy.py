@@ -66,7 +66,7 @@ def _deploy_hardware(args: argparse.Namespace) -> int:
     spec = get_furniture(args.furniture)
     safety = SafetyConfig(**_safety(args))
     low = low_level_for(spec, args.checkpoints, None if args.pose_refine == "none" else args.pose_refine,
-                        device=args.device)
+                        device=args.device, robot="kinova_gen3" if args.arm == "kinova_gen3" else "panda")
     planner = planner_for(spec, low, client_factory(args)(),
                           segmenter=Sam2Segmenter(args.sam2_checkpoint, args.sam2_config, device=args.device),
                           camera=args.planner_camera)

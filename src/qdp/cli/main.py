@@ -70,7 +70,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     check_out_path(args.out)  # StoreError (exit 2) for a regular file or a folder of other files
     cfg = CollectConfig(
         furniture=args.furniture, randomness=args.randomness, episodes=args.episodes, seed=args.seed,
-        workers=args.workers, keep_failed=args.keep_failed, ray=args.ray,
+        workers=args.workers, keep_failed=args.keep_failed, ray=args.ray, robot=args.robot,
         jitter=JitterConfig(pos=args.jitter_pos, yaw=float(np.deg2rad(args.jitter_yaw_deg)), enabled=not args.no_jitter),
     )
     summary = collect(cfg, args.out, progress=not args.quiet)
@@ -150,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_ray_argument(c)
     c.add_argument("--out", required=True, help="store folder (created, or resumed when it exists)")
     c.add_argument("--keep-failed", action="store_true", help="also store episodes whose task failed")
+    add_robot_argument(c)
     c.add_argument("--jitter-pos", type=float, default=0.001, help="per-step jitter of part positions, m")
     c.add_argument("--jitter-yaw-deg", type=float, default=0.5, help="per-step jitter of part yaw, degrees")
     c.add_argument("--no-jitter", action="store_true")

@@ -125,7 +125,7 @@ def record_episode(cfg: CollectConfig, seed: int) -> tuple[dict[str, np.ndarray]
     spec = env.furniture
     obs, _ = env.reset(seed=seed)
     order = random_assembly_order(spec, np.random.default_rng(seed), parts=obs["parts"])
-    policy = ExpertPolicy(spec, seed=seed)
+    policy = ExpertPolicy(spec, seed=seed, robot=cfg.robot)
     jitter_rng = np.random.default_rng([seed, 1])
     rows = empty_rows()
 
