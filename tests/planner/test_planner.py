@@ -398,3 +398,49 @@ def test_offline_reasoner_prefers_a_standing_leg_and_another_after_a_failed_gras
     lid, why = pick(req, [1, 2, 3], [({}, {"skill": "grasp", "part": 2})])
     assert lid == 3 and "failed" in why                            # leg 2's grasp just failed
     assert pick(req, [1], [({}, {"skill": "grasp", "part": 1})])[0] == 1   # nothing else left
+
+
+def _two_legs_frame(left_label, right_label, size=(60, 80)):
+    """Two leg-like masks side by side on a flat depth image (a camera 1 m above, looking down)."""
+    from qdp.planner.segmenter import Segment
+
+    H, W = size
+    depth = np.ones((H, W), np.float32)
+    K = np.array([[100.0, 0, W / 2], [0, 100.0, H / 2], [0, 0, 1]])
+    T = np.eye(4)
+    a = np.zeros((H, W), bool)
+    a[20:40, 10:20] = True
+    b = np.zeros((H, W), bool)
+    b[20:40, 50:60] = True
+    return [Segment(a, left_label, 1.0), Segment(b, right_label, 1.0)], depth, K, T
+
+
+def test_labelled_segments_keep_their_marks_where_geometry_would_swap_them():
+    """Identical legs that trade places: with instance labels (the simulator's masks, SAM 2's
+    video ids) each mark stays with its leg; label-free masks follow the geometry."""
+    tr = MarkTracker()
+    segs, depth, K, T = _two_legs_frame(2, 3)
+    first = {m.label: m.id for m in tr.update(segs, depth, K, T)}
+    segs, depth, K, T = _two_legs_frame(3, 2)  # the legs swapped places
+    after = {m.label: m.id for m in tr.update(segs, depth, K, T) if m.visible}
+    assert after == first
+    free = MarkTracker()
+    segs, depth, K, T = _two_legs_frame(None, None)
+    ids = [m.id for m in free.update(segs, depth, K, T)]
+    segs, depth, K, T = _two_legs_frame(None, None)
+    assert [m.id for m in free.update(segs, depth, K, T)] == ids  # same places, same ids
+
+
+def test_a_raised_looking_leg_far_from_the_hand_is_on_the_table_not_held():
+    """A leg whose lower part hides behind a nearer leg shows its lowest visible point 4.5 cm up
+    (seed 20038 of the expert hierarchy): held only with the hand at it."""
+    from qdp.planner.rules import RuleBasedPlanner
+
+    leg = {"lo": [0.464, -0.216, 0.045], "hi": [0.51, -0.18, 0.12], "centroid": [0.486, -0.197, 0.081],
+           "touching": []}
+    far_hand = {"lo": [0.40, 0.10, 0.25], "hi": [0.50, 0.20, 0.45], "_ref": 5}
+    near_hand = {"lo": [0.46, -0.22, 0.10], "hi": [0.52, -0.17, 0.30], "_ref": 5}
+    state = RuleBasedPlanner._leg_state
+    assert state(leg, [], 0.0, gripper=far_hand) == ("on_table", None)
+    assert state(leg, [], 0.0, gripper=near_hand) == ("held", None)
+    assert state(leg, [], 0.0, gripper=None) == ("held", None)  # the hand unseen: in the air, held

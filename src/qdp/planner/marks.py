@@ -214,6 +214,14 @@ class MarkTracker:
     moves one part at a time); pairs above ``max_cost`` are not matched. Unmatched segments get new ids;
     unmatched marks stay (invisible) and can be matched later.
 
+    A segmenter that names its instances (the simulator's segmentation on the paper's protocol;
+    SAM 2's video predictor keeps object ids the same way) decides identity outright: a mark and
+    a segment of the same label match at no cost, of different labels never. Geometry alone
+    cannot tell four identical legs apart once two of them have stood near each other, and a mark
+    that moves to another leg carries that leg's history with it (the planner then screws an
+    already screwed leg, or grasps one it holds). Label-free masks (the deployable path strips
+    the labels) are tracked by the geometric cost alone.
+
     Args:
         dist_scale: metres of centroid distance that cost as much as no overlap at all.
         max_cost: gate of the assignment.
@@ -238,7 +246,9 @@ class MarkTracker:
             m.centroid = np.asarray(centroid, dtype=np.float64).copy()
             m.mask = None
 
-    def _cost(self, a: Mark, g: dict, mask: np.ndarray) -> float:
+    def _cost(self, a: Mark, g: dict, mask: np.ndarray, label: int | None = None) -> float:
+        if a.label is not None and label is not None:
+            return 0.0 if a.label == label else 1e9  # never matched (above any max_cost)
         size_a = np.linalg.norm(a.hi - a.lo)
         size_b = np.linalg.norm(g["hi"] - g["lo"])
         size = abs(size_a - size_b) / max(size_a, size_b, 1e-3)
@@ -257,7 +267,7 @@ class MarkTracker:
         prev = [m for m in self.regions.values()]
         assigned: dict[int, int] = {}
         if prev and segments:
-            cost = np.array([[self._cost(m, g, s.mask) for g, s in zip(geo, segments)] for m in prev])
+            cost = np.array([[self._cost(m, g, s.mask, s.label) for g, s in zip(geo, segments)] for m in prev])
             for r, c in linear_assignment(cost):
                 if cost[r, c] <= self.max_cost:
                     assigned[c] = prev[r].id

@@ -17,7 +17,8 @@ from qdp.planner.vlm import VlmError, VlmRequest
 RAISED = 0.015       # m: a leg whose lowest visible point is this far above the table is off it
 HOLE_RADIUS = 0.025  # m: a raised leg this close (xy) to a hole stands in it
 CORNER_TOL = 0.02    # m: tabletop centre this close to the fixture-corner pose is in the corner
-IN_AIR = 0.04       # m: a leg whose lowest visible point is this high, not in a hole, is held
+IN_AIR = 0.04       # m: a leg whose lowest visible point is this high, not in a hole, is held ...
+HELD_GAP = 0.03     # m: ... when the gripper's box comes this close to the leg's (or is unseen)
 POINT_GATE = 15.0    # px: w/o marks, history statements attach to an object this close
 
 
@@ -31,8 +32,10 @@ class RuleBasedPlanner:
     - components by shape: the robot reaches highest, the tabletop is the largest flat part,
       legs are the remaining parts of leg size;
     - per leg: on the table (standing, or fallen over), held (raised and touching the robot
-      in the image at the same depth, or more than 4 cm in the air), or standing in a hole (which hole, with marks); per tabletop: in the
-      fixture corner or not (its centre within 2 cm of the corner pose);
+      in the image at the same depth, or more than 4 cm in the air with the robot's hand at it
+      -- a leg whose lower part is hidden behind a nearer one also looks raised), or standing in
+      a hole (which hole, with marks); per tabletop: in the fixture corner or not (its centre
+      within 2 cm of the corner pose);
     - **not** how far a leg's thread is turned: a leg that was only inserted looks like a
       screwed one. The history resolves it (the last skill on that leg, and the progress it
       stated before); a leg found in a hole with nothing in the history about it is taken as
@@ -104,8 +107,10 @@ class RuleBasedPlanner:
                 return "in_hole", None
         if gripper is not None and gripper.get("_ref") in [_point_key(t) for t in r.get("touching", [])]:
             return "held", None
-        if r["lo"][2] > table_z + IN_AIR:  # nothing below it could carry it but the gripper
-            return "held", None
+        if r["lo"][2] > table_z + IN_AIR:  # nothing below it could carry it but the gripper ...
+            if gripper is None or _box_gap(r, gripper) <= HELD_GAP:
+                return "held", None
+            # ... which is elsewhere: the leg's lower part is hidden behind a nearer object
         return "on_table", None
 
     @staticmethod
@@ -347,6 +352,12 @@ class RuleBasedPlanner:
                      {"skill": "insert", "part": self._pointing(r), "contact": hp},
                      {"skill": "screw", "part": self._pointing(r), "contact": hp}]
         return {"reasoning": "stabilize, then each leg from left to right", "plan": plan}
+
+
+def _box_gap(a: dict, b: dict) -> float:
+    """Distance (m) between the 3-D boxes (``lo``, ``hi``) of two regions; 0 where they overlap."""
+    gap = np.maximum(0.0, np.maximum(np.asarray(a["lo"]) - b["hi"], np.asarray(b["lo"]) - a["hi"]))
+    return float(np.linalg.norm(gap))
 
 
 def _point_key(t):
