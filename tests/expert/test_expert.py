@@ -216,3 +216,25 @@ def test_expert_screws_a_second_square_table_leg_with_the_wrist_near_its_limit()
             assert is_assembled(spec, st, leg, hole)
     finally:
         env.close()
+
+
+def test_the_stabilize_drag_goes_round_a_leg_in_its_way():
+    """The tabletop is dragged straight to the corner when nothing stands in the way, and by an
+    L-shaped route when a standing leg would be swept over (the high layout that knocked a leg
+    over in every episode); legs over the tabletop move with it and are no obstacle."""
+    from qdp.assembly.furniture import get_furniture
+    from qdp.expert.stabilize import drag_route
+
+    spec = get_furniture("square_table")
+    parts = np.zeros((5, 7))
+    parts[:, 3] = 1.0  # identity rotations
+    parts[0, :2] = [0.40, -0.12]            # the tabletop
+    goal = np.array([0.55, 0.06])
+    far = [[0.40, 0.25], [0.25, -0.20], [0.30, 0.20], [0.25, 0.05]]
+    parts[1:, :2] = far
+    assert [list(w) for w in drag_route(spec, parts, 0, goal, 0.01)] == [list(goal)]
+    parts[2, :2] = [0.475, -0.03]           # a leg on the straight line
+    route = drag_route(spec, parts, 0, goal, 0.01)
+    assert len(route) == 2 and np.allclose(route[-1], goal)
+    parts[2, :2] = [0.41, -0.11]            # a leg standing in the tabletop: carried, not in the way
+    assert len(drag_route(spec, parts, 0, goal, 0.01)) == 1

@@ -14,8 +14,10 @@ import numpy as np
 
 from qdp.sim.robots import RobotSpec
 
-EXPERT_VERSION = 3
-"""Bumped when the expert's behaviour changes; recorded in every demonstration store. 3: the
+EXPERT_VERSION = 4
+"""Bumped when the expert's behaviour changes; recorded in every demonstration store. 4: the
+stabilize drag goes round the legs standing in its way (an L-shaped route along the walls'
+normals) instead of straight through them, and the Kinova's numbers come from its spec. 3: the
 screw's wrist turn to a grasp yaw more than ``ScrewTuning.max_direct_turn`` away goes in two
 halves, the way the joint-limit check chose. 2: grasp yaw from the fingers' swept footprint,
 screw until seated (1: stores before versions were kept)."""
@@ -38,6 +40,7 @@ class StabilizeTuning:
     stall_distance: float = 0.002  # m, hand this close to its drag goal: stalled
     settle_steps: int = 3
     lift_timeout: int = 15
+    route_clearance: float = 0.01  # m kept between the dragged tabletop and the legs standing about
 
 
 @dataclass(frozen=True)
