@@ -5,7 +5,8 @@
         --out results/kinova/table.json
 
 Each row's per-skill success (the paper's chained rate: successes over attempts of that skill),
-task success with its 95 % Wilson interval, and the ratio of its task success to the Panda's,
+the median error of the queried part's estimate over each skill's steps (the held leg's in
+insert and screw), task success with its 95 % Wilson interval, and the ratio of its task success to the Panda's,
 all on the seeds and repetitions every row ran (the Panda's 5 x 50 log holds the Kinova rows'
 repetitions among its own). Writes the JSON and a Markdown table beside it.
 """
@@ -15,6 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+
+import numpy as np
 
 from qdp.agent.deploy import wilson_interval
 from qdp.common.files import write_json_atomic, write_text_atomic
@@ -32,7 +35,11 @@ def row(label: str, eps: list[dict], extra: dict) -> dict:
     for s in SKILLS:
         tries = [o for e in eps for o in e["outcomes"] if o["skill"] == s]
         ok = sum(bool(o["success"]) for o in tries)
-        per[s] = {"attempts": len(tries), "successes": ok, "rate": round(ok / len(tries), 4) if tries else None}
+        err = [o["est_error_mm"]["part_pos"] for o in tries
+               if (o.get("est_error_mm") or {}).get("part_pos") is not None]
+        per[s] = {"attempts": len(tries), "successes": ok, "rate": round(ok / len(tries), 4) if tries else None,
+                  # the queried part's estimate (the encoder's, refined) against the truth, over the skill
+                  "part_error_mm_median": round(float(np.median(err)), 3) if err else None}
     n_ok = sum(bool(e["success"]) for e in eps)
     lo, hi = wilson_interval(n_ok, len(eps))
     causes: dict[str, dict[str, int]] = {}
