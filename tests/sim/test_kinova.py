@@ -207,3 +207,45 @@ def test_the_clouds_draw_the_robotiq_fingers_where_the_simulator_has_them(sim):
         drawn = raw.meshes["left"][0] + geo.finger_offset("left", sim.gripper_width())
         # the file's left finger also holds the pad's box; compare the mesh part's centroid
         np.testing.assert_allclose(drawn[:len(live)].mean(0), live.mean(0), atol=3e-4)
+
+
+@pytest.mark.parametrize("robot", ["panda", "kinova_gen3"])
+def test_each_robots_finger_sweep_is_its_open_fingers_collision_geometry(robot):
+    """The expert's grasp keeps other parts out of the area the open fingers sweep: the spec's
+    ``finger_sweep`` is that area's reach and half width, measured on the assembled model."""
+    from qdp.sim.hand_geometry import _box_mesh, _mesh_arrays, _pose_coupled
+
+    s = AssemblySim(SimConfig(furniture="one_leg", robot=robot))
+    m, d = s.model, s.data
+    mujoco.mj_resetData(m, d)
+    d.qpos[s.arm_qpos] = s.robot.home_qpos
+    if s.robot.width_table is None:
+        d.qpos[s.finger_qpos] = s.robot.max_width / 2
+    else:
+        _pose_coupled(s, 0.0)
+    mujoco.mj_kinematics(m, d)
+    Rt, pt = d.site_xmat[s.tcp_site].reshape(3, 3), d.site_xpos[s.tcp_site]
+    fingers = set()
+    for b in range(m.nbody):  # the fingers' common parent (the hand) and every body below it
+        k = b
+        while k > 0 and k not in [m.body_parentid[m.body(f).id] for f in s.robot.finger_bodies]:
+            k = m.body_parentid[k]
+        if k > 0:
+            fingers.add(b)
+    pts = []
+    for g in range(m.ngeom):
+        if m.geom_bodyid[g] not in fingers or m.geom_contype[g] == 0:
+            continue
+        t = int(m.geom_type[g])
+        if t == int(mujoco.mjtGeom.mjGEOM_MESH):
+            V = _mesh_arrays(m, g)[0]
+        elif t == int(mujoco.mjtGeom.mjGEOM_BOX):
+            V = _box_mesh(m.geom_size[g])[0]
+        else:  # capsules: their bounding box
+            r, h = m.geom_size[g][:2]
+            V = _box_mesh(np.array([r, r, h + r]))[0]
+        pts.append((V @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g] - pt) @ Rt)
+    P = np.concatenate(pts)
+    band = P[P[:, 2] >= P[:, 2].max() - 0.05]
+    assert np.abs(band[:, 1]).max() == pytest.approx(s.robot.finger_sweep[0], abs=1.5e-3)
+    assert np.abs(band[:, 0]).max() == pytest.approx(s.robot.finger_sweep[1], abs=1.5e-3)

@@ -129,7 +129,9 @@ class ExpertConfig:
         max_retries: re-attempts of a failed grasp or insertion before giving up.
         pad_below_tcp: the robot's finger pads reach this far below the tool centre, m (from
             its :class:`~qdp.sim.robots.RobotSpec`; :class:`~qdp.expert.policy.ExpertPolicy`
-            sets it, and ``screw.q7_limit``, from the robot it is given).
+            sets it, ``finger_sweep`` -- the open fingers' outer reach along the closing
+            direction and half width across it, m -- and ``screw.q7_limit`` from the robot it is
+            given).
         stabilize / grasp / insert / screw: each skill's own numbers.
     """
 
@@ -149,6 +151,7 @@ class ExpertConfig:
     screw_press: float = 0.005
     max_retries: int = 3
     pad_below_tcp: float = 0.050
+    finger_sweep: tuple[float, float] = (0.066, 0.020)
     stabilize: StabilizeTuning = field(default_factory=StabilizeTuning)
     grasp: GraspTuning = field(default_factory=GraspTuning)
     insert: InsertTuning = field(default_factory=InsertTuning)
@@ -160,4 +163,5 @@ def for_robot(config: ExpertConfig, robot: RobotSpec) -> ExpertConfig:
     reach below the tool centre, and the wrist range the screw keeps inside (``q7_limit``: the
     last joint's range less ``wrist_margin``; unlimited for a wrist that turns without limit)."""
     limit = float("inf") if robot.wrist_limit is None else robot.wrist_limit - config.screw.wrist_margin
-    return replace(config, pad_below_tcp=robot.pad_below_tcp, screw=replace(config.screw, q7_limit=limit))
+    return replace(config, pad_below_tcp=robot.pad_below_tcp, finger_sweep=robot.finger_sweep,
+                   screw=replace(config.screw, q7_limit=limit))

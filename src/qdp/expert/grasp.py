@@ -30,7 +30,8 @@ class Grasp(SkillMachine):
         face-aligned that leaves the closing fingers ``CLEARANCE_WANTED`` of room, the smaller
         wrist turn between equal ones; where none does, the one with the most room."""
         yaw_now = yaw_of(quat_to_mat(obs["robot"]["ee_quat"]) @ R_DOWN.T)
-        options = grasp_options(self.spec, obs["parts"], self.part, pad_below=self.cfg.pad_below_tcp)
+        options = grasp_options(self.spec, obs["parts"], self.part, pad_below=self.cfg.pad_below_tcp,
+                                sweep=self.cfg.finger_sweep)
         ok = [o for o in options if o[0] >= CLEARANCE_WANTED]
         if ok:
             yaw = min(ok, key=lambda o: (round(abs(o[1]), 6), abs(float(wrap_angle(o[2] - yaw_now)))))[2]

@@ -16,7 +16,8 @@ from qdp.expert.machine import pose_of
 PAD_BELOW_TCP = 0.050  # m, lowest point of the Panda's finger pads below the tool centre (its spec's pad_below_tcp)
 # Footprint swept by each finger as it closes (m), measured on the Panda's finger collision
 # geometry: from the open finger's outer face (66 mm from the tool centre along the closing
-# direction) in to where its pads meet the part, and 20 mm either side across.
+# direction) in to where its pads meet the part, and 20 mm either side across (the Panda's spec's
+# finger_sweep; another robot's comes from its spec through ExpertConfig.finger_sweep).
 FINGER_OUTER, FINGER_HALF_ACROSS = 0.066, 0.020
 # Tool yaws tried around each face-aligned one: a square leg closed on up to 30 degrees off its
 # faces turns into the pads (it stands on a low-friction table), so a crowded leg can still be
@@ -55,14 +56,17 @@ def part_footprints(spec: FurnitureSpec, parts: np.ndarray, skip: set[int], abov
     return out
 
 
-def finger_room(footprints: list[np.ndarray], centre: np.ndarray, yaw: float, inner: float) -> float:
+def finger_room(footprints: list[np.ndarray], centre: np.ndarray, yaw: float, inner: float,
+                sweep: tuple[float, float] = (FINGER_OUTER, FINGER_HALF_ACROSS)) -> float:
     """Smallest gap (m, negative when overlapping) between the area the two fingers sweep as
     they close on a part of half-width ``inner`` at ``centre`` (xy) with tool yaw ``yaw``, and
-    the ``footprints``."""
+    the ``footprints``; ``sweep``: the open fingers' outer reach along the closing direction and
+    half width across it (the robot's :attr:`~qdp.sim.robots.RobotSpec.finger_sweep`)."""
+    outer, across = sweep
     u = np.array([-np.sin(yaw), np.cos(yaw)])  # closing axis
     v = np.array([np.cos(yaw), np.sin(yaw)])
-    half = np.array([(FINGER_OUTER - inner) / 2, FINGER_HALF_ACROSS])
-    mid = (FINGER_OUTER + inner) / 2
+    half = np.array([(outer - inner) / 2, across])
+    mid = (outer + inner) / 2
     gap = np.inf
     for pts in footprints:
         for sgn in (-1.0, 1.0):
@@ -75,7 +79,8 @@ def finger_room(footprints: list[np.ndarray], centre: np.ndarray, yaw: float, in
 
 
 def grasp_options(spec: FurnitureSpec, parts: np.ndarray, part: int,
-                  skip: set[int] | None = None, pad_below: float = PAD_BELOW_TCP) -> list[tuple[float, float, float]]:
+                  skip: set[int] | None = None, pad_below: float = PAD_BELOW_TCP,
+                  sweep: tuple[float, float] = (FINGER_OUTER, FINGER_HALF_ACROSS)) -> list[tuple[float, float, float]]:
     """Every candidate top-down grasp of leg ``part``: ``(room m, offset rad, tool yaw rad)``
     for the four face-aligned yaws and :data:`YAW_OFFSETS` around each; parts in ``skip``
     (besides ``part`` itself) are treated as absent; ``pad_below``: the robot's pads reach this far
@@ -85,12 +90,12 @@ def grasp_options(spec: FurnitureSpec, parts: np.ndarray, part: int,
     footprints = part_footprints(spec, parts, {part} | (skip or set()), grasp_z - pad_below)
     inner = spec.parts[part].half_extents[0]
     leg_yaw = yaw_of(T[:3, :3])
-    return [(finger_room(footprints, T[:3, 3], leg_yaw + k * np.pi / 2 + off, inner), float(off),
+    return [(finger_room(footprints, T[:3, 3], leg_yaw + k * np.pi / 2 + off, inner, sweep), float(off),
              float(leg_yaw + k * np.pi / 2 + off))
             for k in range(4) for off in YAW_OFFSETS]
 
 
 def grasp_room(spec: FurnitureSpec, parts: np.ndarray, part: int, skip: set[int] | None = None,
-               pad_below: float = PAD_BELOW_TCP) -> float:
+               pad_below: float = PAD_BELOW_TCP, sweep: tuple[float, float] = (FINGER_OUTER, FINGER_HALF_ACROSS)) -> float:
     """The most room (m) any candidate grasp of ``part`` leaves (:func:`grasp_options`)."""
-    return max(o[0] for o in grasp_options(spec, parts, part, skip, pad_below))
+    return max(o[0] for o in grasp_options(spec, parts, part, skip, pad_below, sweep))

@@ -65,6 +65,9 @@ class RobotSpec:
         wrist_camera_xml: the wrist camera's ``<camera>`` element, placed in the TCP site's body.
         pad_below_tcp: lowest point of the finger pads below the tool centre, fingers closed on a
             30 mm leg, m (the expert keeps the pads clear of the tabletop with it).
+        finger_sweep: the open fingers' collision geometry within 50 mm of the fingertips' lowest
+            point: its outer reach from the tool axis along the closing direction and its half
+            width across it, m (the expert's grasp keeps other parts out of the area they sweep).
         wrist_limit: range (+-, rad) of the last arm joint, which turns the hand about the tool
             axis; None: it turns without limit (the screw then never unwinds the wrist).
         published: the manufacturer's figures the description is checked against, with their
@@ -95,6 +98,7 @@ class RobotSpec:
         '<camera name="wrist" pos="0.07 0 0.13" quat="0 0.1305262 -0.9914449 0" fovy="70"/>'
     )
     pad_below_tcp: float = 0.050
+    finger_sweep: tuple[float, float] = (0.066, 0.020)
     wrist_limit: float | None = 2.8973
     published: tuple[tuple[str, object, str], ...] = ()
 
@@ -239,6 +243,7 @@ KINOVA_PAD_BELOW_TCP = 0.050
 Panda-trained policy's targets hold the Kinova's pads 31 mm higher than the Panda's, and its
 stabilize presses on nothing: 0 of 2 episodes in a first try.)"""
 PAD_HALF_THICKNESS = 0.001      # m, the packaged fingerpad box's half thickness (its contact face)
+PAD_SWEEP_BAND = 0.050          # m above the fingertips' lowest point counted in the finger sweep
 
 # The linkage of the 2F-85 (one driver per side, a parallelogram of outer and inner knuckle): the
 # packaged file couples it with two soft tendons and drives both sides with independent position
@@ -275,8 +280,8 @@ def _robotiq_tree() -> tuple[ET.Element, list[str]]:
 
 def _robotiq_geometry(body_xml: str, mesh_xml: str) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Driver angles, openings, the pads' centre height in the adapter frame at a 30 mm opening,
-    and the fingertips' lowest point below it, from the gripper alone compiled and posed along its
-    driver's travel (kinematics only)."""
+    the fingertips' lowest point below it, and the open fingers' sweep (:func:`_open_sweep`), from
+    the gripper alone compiled and posed along its driver's travel (kinematics only)."""
     eq = "".join(f'<joint joint1="{j}" joint2="finger_joint" polycoef="0 {c:g} 0 0 0"/>' for j, c in _ROBOTIQ_COUPLING)
     xml = (f'<mujoco><compiler angle="radian" autolimits="true"/><asset>{mesh_xml}</asset>'
            f'<worldbody>{body_xml}</worldbody><equality>{eq}</equality></mujoco>')
@@ -303,7 +308,27 @@ def _robotiq_geometry(body_xml: str, mesh_xml: str) -> tuple[np.ndarray, np.ndar
     order = np.argsort(widths_a)
     z_tcp = float(np.interp(KINOVA_TCP_GRASP_WIDTH, widths_a[order], np.array(heights)[order]))
     low_tcp = float(np.interp(KINOVA_TCP_GRASP_WIDTH, widths_a[order], np.array(lows)[order]))
-    return angles, widths_a, z_tcp, low_tcp - z_tcp
+    return angles, widths_a, z_tcp, low_tcp - z_tcp, _open_sweep(m, d)
+
+
+def _open_sweep(m, d) -> tuple[float, float]:
+    """The open gripper's collision geometry within 50 mm of its lowest point (adapter frame:
+    y closing, z approach): its reach along y and half width along x, m."""
+    d.qpos[:] = 0.0  # the driver at zero: open (every coupled joint at zero too)
+    mujoco.mj_kinematics(m, d)
+    pts = []
+    for g in range(m.ngeom):
+        if m.geom_contype[g] == 0:
+            continue
+        if int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_MESH):
+            mid = m.geom_dataid[g]
+            V = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]].astype(np.float64)
+        else:  # boxes
+            V = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], np.float64) * m.geom_size[g]
+        pts.append(V @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
+    P = np.concatenate(pts)
+    band = P[P[:, 2] >= P[:, 2].max() - PAD_SWEEP_BAND]
+    return float(np.abs(band[:, 1]).max()), float(np.abs(band[:, 0]).max())
 
 
 @lru_cache(maxsize=None)
@@ -350,8 +375,8 @@ def _kinova_gen3() -> RobotSpec:
     for el in g_tmp.iter():
         if "mesh" in el.attrib:
             el.attrib["mesh"] = _gen3_prefixed(el.attrib["mesh"])
-    angles, widths, z_pads, tips_below_pads = _robotiq_geometry(ET.tostring(g_tmp, encoding="unicode"),
-                                                                "".join(grip_meshes))
+    angles, widths, z_pads, tips_below_pads, sweep = _robotiq_geometry(ET.tostring(g_tmp, encoding="unicode"),
+                                                                       "".join(grip_meshes))
     z_tcp = z_pads + tips_below_pads - KINOVA_PAD_BELOW_TCP
 
     hand = base.find(".//body[@name='right_hand']")
@@ -482,6 +507,7 @@ def _kinova_gen3() -> RobotSpec:
         width_table=(tuple(float(a) for a in angles), tuple(float(w) for w in widths)),
         wrist_camera_xml=(f'<camera name="wrist" pos="{_fmt3(cam_pos)}" quat="{_fmt3(cam_quat)}" fovy="70"/>'),
         pad_below_tcp=KINOVA_PAD_BELOW_TCP,
+        finger_sweep=sweep,
         wrist_limit=None,
         published=KINOVA_GEN3_PUBLISHED,
     )

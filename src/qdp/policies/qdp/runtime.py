@@ -127,6 +127,7 @@ class QdpPolicy:
                  device: str = "cpu", inference_steps: int | None = None, action_steps: int | None = None,
                  timestep_spacing: str | None = None, refine=None, jit: bool = False, robot: str = "panda"):
         self.spec = get_furniture(furniture) if isinstance(furniture, str) else furniture
+        self.robot = robot
         self.decoders = {Skill.parse(k): v.eval().to(device) for k, v in decoders.items()}
         if jit:
             for d in self.decoders.values():

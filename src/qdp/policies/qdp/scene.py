@@ -271,7 +271,7 @@ class SceneEstimator:
         if refine is False:
             refiner = None
         elif refine is True and refiner is None:
-            refiner = GeometricRefiner(policy.spec, policy.rotation, RefineConfig())
+            refiner = GeometricRefiner(policy.spec, policy.rotation, RefineConfig(), robot=getattr(policy, "robot", "panda"))
         return cls(policy.encoder, policy.spec, policy.rotation, refiner, device=str(policy.device), **kw)
 
     def _queries(self) -> list[Query]:
