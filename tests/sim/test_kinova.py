@@ -249,3 +249,21 @@ def test_each_robots_finger_sweep_is_its_open_fingers_collision_geometry(robot):
     band = P[P[:, 2] >= P[:, 2].max() - 0.05]
     assert np.abs(band[:, 1]).max() == pytest.approx(s.robot.finger_sweep[0], abs=1.5e-3)
     assert np.abs(band[:, 0]).max() == pytest.approx(s.robot.finger_sweep[1], abs=1.5e-3)
+
+
+def test_a_wrist_wound_up_by_screw_turns_does_not_drag_the_arm():
+    """Joint 7 turns without limit, so three screw turns leave it 6 pi from the posture: the
+    controller's null-space pull takes the shortest angle and the arm holds the tool still."""
+    env = AssemblyEnv(furniture="one_leg", randomness="low", robot="kinova_gen3")
+    obs, _ = env.reset(seed=0)
+    sim = env.sim
+    q = sim.robot.home_qpos.copy()
+    q[6] += 6 * np.pi  # the same hand pose, three turns on
+    sim.data.qpos[sim.arm_qpos] = q
+    mujoco.mj_forward(sim.model, sim.data)
+    hold = rot6d_action(obs["robot"]["ee_pos"], quat_to_mat(obs["robot"]["ee_quat"]), -1.0)
+    for _ in range(20):
+        obs, *_ = env.step(hold)
+    assert np.linalg.norm(obs["robot"]["ee_pos"] - hold[:3]) < 0.002
+    np.testing.assert_allclose(obs["robot"]["joint_pos"][:6], sim.robot.home_qpos[:6], atol=0.02)
+    env.close()

@@ -69,6 +69,10 @@ class OperationalSpaceController:
         self.torque_limits = np.asarray(torque_limits, dtype=np.float64)
         self.null_qpos = np.asarray(null_qpos, dtype=np.float64)
         self.arm_qpos = np.array([model.jnt_qposadr[model.dof_jntid[d]] for d in self.arm_dofs])
+        # Joints that turn without limit (the Kinova's 1, 3, 5, 7): their posture error is the
+        # shortest angle to the posture, else a wrist wound up by a few screw turns would drag
+        # the whole arm (through the torque limits) towards the posture's number of turns.
+        self._continuous = ~model.jnt_limited[model.dof_jntid[self.arm_dofs]].astype(bool)
         self.gains = gains
         t = self.tree_dofs
         contiguous = np.array_equal(t, np.arange(t[0], t[-1] + 1))
@@ -146,7 +150,11 @@ class OperationalSpaceController:
         # N^T tau0 = tau0 - J^T Lambda J M^-1 tau0.
         tau0 = self._tau0
         q = self._qpos_arm if self._qpos_arm is not None else d.qpos[self.arm_qpos]
-        tau0[self._arm_in_tree] = self._kp_null * (self.null_qpos - q) - self._kd_null * d.qvel[self._arm_slice]
+        err = self.null_qpos - q
+        if self._continuous.any():
+            err = err.copy()
+            err[self._continuous] = (err[self._continuous] + np.pi) % (2.0 * np.pi) - np.pi
+        tau0[self._arm_in_tree] = self._kp_null * err - self._kd_null * d.qvel[self._arm_slice]
         mujoco.mju_cholSolve(self._y, self._A, acc - JMinv @ tau0)
         tau = J.T @ self._y + tau0
         out = tau[self._arm_in_tree] + d.qfrc_bias[self._arm_slice]
