@@ -16,6 +16,7 @@ from qdp.assembly.transforms import quat_to_mat, rot6d_action
 from qdp.expert.config import ExpertConfig, for_robot
 from qdp.sim.core import AssemblySim, SimConfig
 from qdp.sim.env import AssemblyEnv
+from qdp.sim.hand_geometry import _pose_coupled
 from qdp.sim.robots import KINOVA_GEN3_PUBLISHED, KINOVA_TCP_GRASP_WIDTH, ROBOTIQ_MASS, get_robot
 
 PUB = {k: v for k, v, _ in KINOVA_GEN3_PUBLISHED}
@@ -73,11 +74,8 @@ def test_the_gripper_opens_85_mm_and_its_pads_stay_parallel(sim):
     for q in (0.0, 0.3, 0.6):
         mujoco.mj_resetData(m, d)
         d.qpos[sim.arm_qpos] = sim.robot.home_qpos
-        d.qpos[m.joint("gen3_finger_joint").qposadr[0]] = q
-        for j, c in (("right_outer_knuckle_joint", 1), ("left_inner_knuckle_joint", 1),
-                     ("right_inner_knuckle_joint", 1), ("left_inner_finger_joint", -1),
-                     ("right_inner_finger_joint", -1)):
-            d.qpos[m.joint("gen3_" + j).qposadr[0]] = c * q
+        d.qpos[sim.finger_qpos[0]] = q
+        _pose_coupled(sim, q)
         mujoco.mj_kinematics(m, d)
         R = d.geom_xmat[pad].reshape(3, 3)
         R0 = R if R0 is None else R0
@@ -91,9 +89,8 @@ def test_the_tool_centre_is_on_the_grippers_axis_50_mm_above_the_fingertips(sim)
     q = float(np.interp(KINOVA_TCP_GRASP_WIDTH, w[::-1], a[::-1]))
     mujoco.mj_resetData(m, d)
     d.qpos[sim.arm_qpos] = sim.robot.home_qpos
-    for j, c in (("finger_joint", 1), ("right_outer_knuckle_joint", 1), ("left_inner_knuckle_joint", 1),
-                 ("right_inner_knuckle_joint", 1), ("left_inner_finger_joint", -1), ("right_inner_finger_joint", -1)):
-        d.qpos[m.joint("gen3_" + j).qposadr[0]] = c * q
+    d.qpos[sim.finger_qpos[0]] = q
+    _pose_coupled(sim, q)
     mujoco.mj_kinematics(m, d)
     Rt, pt = d.site_xmat[sim.tcp_site].reshape(3, 3), d.site_xpos[sim.tcp_site]
     l = (d.geom_xpos[m.geom("gen3_left_fingerpad_collision").id] - pt) @ Rt
@@ -187,7 +184,7 @@ def test_the_clouds_draw_the_robotiq_fingers_where_the_simulator_has_them(sim):
     """The exported hand (``python -m qdp.sim.hand_geometry --robot kinova_gen3``) with its
     linkage table puts each finger where the simulator's kinematics put it, at any opening."""
     from qdp.perception.hand import gripper_geometry, hand_meshes
-    from qdp.sim.hand_geometry import _mesh_arrays, _pose_coupled
+    from qdp.sim.hand_geometry import _mesh_arrays
 
     geo = gripper_geometry("kinova_gen3")
     raw = hand_meshes("kinova_gen3")
@@ -213,7 +210,7 @@ def test_the_clouds_draw_the_robotiq_fingers_where_the_simulator_has_them(sim):
 def test_each_robots_finger_sweep_is_its_open_fingers_collision_geometry(robot):
     """The expert's grasp keeps other parts out of the area the open fingers sweep: the spec's
     ``finger_sweep`` is that area's reach and half width, measured on the assembled model."""
-    from qdp.sim.hand_geometry import _box_mesh, _mesh_arrays, _pose_coupled
+    from qdp.sim.hand_geometry import _box_mesh, _mesh_arrays
 
     s = AssemblySim(SimConfig(furniture="one_leg", robot=robot))
     m, d = s.model, s.data

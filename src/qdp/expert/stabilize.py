@@ -31,6 +31,8 @@ class Stabilize(SkillMachine):
         LIFT = auto()
         DONE = auto()
 
+    _route: list[np.ndarray] | tuple = ()  # the drag's remaining waypoints (hand goals), set at TURN's end
+
     def _top(self, obs) -> np.ndarray:
         return pose_of(obs["parts"][self.part])
 
@@ -75,7 +77,7 @@ class Stabilize(SkillMachine):
         elif self.phase == Ph.DRAG:
             done = np.linalg.norm(T[:2, 3] - tgt[:2]) < c.at_corner
             reached = self.k > c.stall_after and np.linalg.norm(ee[:2] - self.goal.pos[:2]) < c.stall_distance
-            if getattr(self, "_route", None) and not done and (reached or self._timed_out()):
+            if self._route and not done and (reached or self._timed_out()):
                 self._enter(Ph.DRAG, self._route.pop(0), R_now, 1.0, timeout=c.drag_timeout, threshold=0.0,
                             speed=c.drag_speed)
             elif done or self._timed_out() or reached:

@@ -241,7 +241,7 @@ KINOVA_PAD_BELOW_TCP = 0.050
 ``pad_below_tcp``), so that a tool pose means the same placement of the fingertips on both arms.
 (A TCP at the pads' centre, 18.75 mm above that point, is the other natural choice; with it a
 Panda-trained policy's targets hold the Kinova's pads 31 mm higher than the Panda's, and its
-stabilize presses on nothing: 0 of 2 episodes in a first try.)"""
+stabilize presses on nothing.)"""
 PAD_HALF_THICKNESS = 0.001      # m, the packaged fingerpad box's half thickness (its contact face)
 PAD_SWEEP_BAND = 0.050          # m above the fingertips' lowest point counted in the finger sweep
 
